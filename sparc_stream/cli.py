@@ -1,0 +1,74 @@
+"""The one `sparc` console script: argparse subcommands, each living in its own module.
+
+A subcommand module exposes ``add_arguments(parser)`` and ``run(args) -> int``.
+Modules are imported only when their subcommand runs, so ``sparc --help`` and
+the light commands never import torch or MuJoCo.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# name -> (module, one-line help). Nested names ("train policy") become sub-subcommands.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "compress": ("codec.cli_compress", "compress one image to a file with any codec"),
+    "decompress": ("codec.cli_decompress", "decompress a file written by `sparc compress`"),
+    "bench codec": ("codec.bench", "per-component codec latency, memory and bytes (paper Table 2)"),
+    "train codec": ("codec.train_cli", "train the learned codec"),
+    "train policy": ("server.train_cli", "train the default flow-matching policy"),
+    "record": ("sim_client.record", "record scripted-expert demonstrations to robomimic HDF5"),
+    "experts": ("sim_client.expert_eval", "measure scripted-expert success rates"),
+    "eval": ("sim_client.evaluate", "closed-loop policy success per task (lockstep)"),
+    "edge": ("edge.daemon", "edge daemon: encode camera frames and publish them on Zenoh"),
+    "server": ("server.daemon", "server daemon: decode frames, run the policy, publish actions"),
+    "sim": ("sim_client.daemon", "robosuite sim client with an async action queue"),
+    "demo": ("sparc_stream.demo", "local demo: sim + edge + server on loopback"),
+}
+
+
+def _build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, dict]:
+    parser = argparse.ArgumentParser(prog="sparc", description=__doc__.splitlines()[0])
+    parser.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, ...)")
+    subs = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    groups: dict[str, argparse._SubParsersAction] = {}
+    targets: dict[str, str] = {}
+    for name, (module, help_) in COMMANDS.items():
+        parts = name.split()
+        if len(parts) == 1:
+            p = subs.add_parser(parts[0], help=help_, description=help_)
+        else:
+            if parts[0] not in groups:
+                g = subs.add_parser(parts[0], help=f"{parts[0]} commands")
+                groups[parts[0]] = g.add_subparsers(dest="subcommand", metavar="WHAT", required=True)
+            p = groups[parts[0]].add_parser(parts[1], help=help_, description=help_)
+        p.set_defaults(_module=module)
+        targets[name] = module
+        # Import the module's arguments only for the subcommand actually asked for,
+        # so `sparc edge --help` documents every option without importing torch elsewhere.
+        if _wants(argv, parts):
+            importlib.import_module(module).add_arguments(p)
+    return parser, targets
+
+
+def _wants(argv: list[str], parts: list[str]) -> bool:
+    words = [a for a in argv if not a.startswith("-")]
+    return words[: len(parts)] == parts
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser, _ = _build_parser(argv)
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    module = importlib.import_module(args._module)
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
