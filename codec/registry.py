@@ -33,3 +33,15 @@ def make_decoder(name: str, **options) -> StreamDecoder:
 
 def available() -> list[str]:
     return sorted(CODECS)
+
+
+# Modules that register the built-in codecs. They hold only `register(...)` calls
+# (no PyAV, OpenCV or torch), so importing the registry stays cheap; they import
+# this module back, which is safe because everything above is already defined.
+BUILTIN_MODULES: tuple[str, ...] = ("codec.baselines",)
+for _module in BUILTIN_MODULES:
+    importlib.import_module(_module)
+
+
+register("sparc", "codec.learned:SparcEncoder:SparcDecoder")
+register("hyperprior", "codec.learned:HyperpriorEncoder:HyperpriorDecoder")

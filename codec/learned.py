@@ -1,0 +1,217 @@
+"""Stream encoder/decoder for the learned codecs: ``sparc`` (masked) and ``hyperprior``.
+
+Payload layout (little endian), followed by the z bitstream then the y bitstream::
+
+    u8 version | u8 flags | u16 mask ratio (1e-4 units, 0xFFFF = threshold)
+    u16 len(z bytes) | u32 crc32(z bytes + y bytes)
+
+Only the unmasked entries of y are coded; the decoder rebuilds the mask from the
+decoded z, its own memory of past hyper-decoder features and the robot state.
+"""
+
+from __future__ import annotations
+
+import collections
+import struct
+import time
+import zlib
+
+import numpy as np
+import torch
+
+from codec.api import (
+    CorruptPayload,
+    InputError,
+    StateMismatch,
+    StreamDecoder,
+    StreamEncoder,
+    check_image,
+)
+from codec.models import SIZE_MULTIPLE, hyper_shape
+from codec.sparc import CodingState, masked_y_hat
+from codec.zoo import LoadedModel, load
+from sparc_stream.types import CAMERAS
+from sparc_stream.wire import Frame
+
+PAYLOAD_VERSION = 1
+_HEADER = struct.Struct("<BBHHI")
+_THRESHOLD = 0xFFFF
+
+
+def _camera_index(camera: int | str, num_cameras: int) -> int:
+    if isinstance(camera, str) and not camera.isdigit():
+        if camera not in CAMERAS:
+            raise InputError(f"unknown camera {camera!r}; known: {CAMERAS}")
+        camera = CAMERAS.index(camera)
+    idx = int(camera)
+    if not 0 <= idx < num_cameras:
+        raise InputError(f"camera index {idx} out of range 0..{num_cameras - 1}")
+    return idx
+
+
+def _ratio_code(mask_ratio: float | None) -> int:
+    if mask_ratio is None:
+        return _THRESHOLD
+    if not 0.0 <= float(mask_ratio) <= 1.0:
+        raise InputError(f"mask_ratio must be in [0, 1], got {mask_ratio}")
+    return int(round(float(mask_ratio) * 10000))
+
+
+class _Memory:
+    """The last L hyper-decoder features u of one camera stream (H_t without u_t)."""
+
+    def __init__(self, length: int):
+        self.items: collections.deque[torch.Tensor] = collections.deque(maxlen=length)
+
+    def tensor(self) -> torch.Tensor | None:
+        if not self.items:
+            return None
+        return torch.stack(list(self.items), dim=1)
+
+    def push(self, u: torch.Tensor) -> None:
+        if not self.items:  # after a refresh the memory starts as copies of u_t
+            self.items.extend([u] * (self.items.maxlen - 1))
+        self.items.append(u)
+
+    def clear(self) -> None:
+        self.items.clear()
+
+
+class _Learned:
+    codec_name = "sparc"
+
+    def __init__(self, model: str | LoadedModel | None = None, camera: int | str = 0,
+                 mask_ratio: float | None = None):
+        loaded = model if isinstance(model, LoadedModel) else load(model or self.codec_name)
+        self.loaded = loaded
+        self.model = loaded.model
+        self.codec_id = "sparc" if self.model.selector is not None else "hyperprior"
+        self.model_id = loaded.model_id
+        self.weights_hash = loaded.weights_hash
+        self.camera = _camera_index(camera, self.model.cfg.num_cameras)
+        self.ratio_code = _ratio_code(mask_ratio)
+        self.memory = _Memory(self.model.cfg.history)
+
+    @property
+    def mask_ratio(self) -> float | None:
+        return None if self.ratio_code == _THRESHOLD else self.ratio_code / 10000
+
+
+class SparcEncoder(_Learned, StreamEncoder):
+    def __init__(self, model=None, camera=0, mask_ratio=None):
+        StreamEncoder.__init__(self)
+        _Learned.__init__(self, model, camera, mask_ratio)
+
+    def encode(self, image: np.ndarray, state: np.ndarray | None = None) -> Frame:
+        image = check_image(image, SIZE_MULTIPLE)
+        seq, refresh = self._next()
+        if refresh:
+            self.memory.clear()
+        t = {}
+        t0 = time.perf_counter()
+        x = torch.from_numpy(image).permute(2, 0, 1).unsqueeze(0).float() / 255.0
+        with torch.no_grad():
+            y = self.model.backbone.g_a(x)
+            t1 = time.perf_counter()
+            z = self.model.backbone.h_a(y)
+        t2 = time.perf_counter()
+        eb = self.model.backbone.entropy_bottleneck
+        z_bytes, z_sym = eb.compress(z)
+        z_hat = eb.dequantize(z_sym)
+        t3 = time.perf_counter()
+        cs = self.model.coding_state(z_hat, self.memory.tensor(), state, self.camera,
+                                     self.mask_ratio, timings=t)
+        t4 = time.perf_counter()
+        gc = self.model.backbone.gaussian_conditional
+        keep = cs.mask.reshape(-1)
+        symbols = gc.symbols(y, cs.means).reshape(-1)
+        y_bytes = gc.compress(symbols[keep], cs.indexes.reshape(-1)[keep])
+        t5 = time.perf_counter()
+        self.memory.push(cs.u)
+        flags = 1 if self.model.selector is not None else 0
+        header = _HEADER.pack(PAYLOAD_VERSION, flags, self.ratio_code, len(z_bytes),
+                              zlib.crc32(z_bytes + y_bytes))
+        t.update(main_enc_ms=(t1 - t0) * 1e3, hyper_enc_ms=(t2 - t1) * 1e3,
+                 hyper_entropy_enc_ms=(t3 - t2) * 1e3, entropy_enc_ms=(t5 - t4) * 1e3,
+                 coded_symbols=float(keep.sum()), total_symbols=float(keep.size),
+                 encode_ms=(t5 - t0) * 1e3)
+        return Frame(
+            codec=self.codec_id, model=self.model_id, weights_hash=self.weights_hash,
+            height=image.shape[0], width=image.shape[1], seq=seq, refresh=refresh,
+            depends_on=() if refresh else (seq - 1,), state_checksum=cs.checksum,
+            payload=header + z_bytes + y_bytes, latent_bytes=len(z_bytes) + len(y_bytes),
+            timings=t,
+        )
+
+
+class SparcDecoder(_Learned, StreamDecoder):
+    def __init__(self, model=None, camera=0, mask_ratio=None):
+        StreamDecoder.__init__(self)
+        _Learned.__init__(self, model, camera, mask_ratio)
+        self.last_state: CodingState | None = None
+
+    def reset(self) -> None:
+        super().reset()
+        self.memory.clear()
+
+    def decode(self, frame: Frame, state: np.ndarray | None = None) -> np.ndarray:
+        self.check_frame(frame)
+        version, flags, ratio_code, z_len, crc = self._header(frame.payload)
+        body = frame.payload[_HEADER.size:]
+        if zlib.crc32(body) != crc:
+            raise CorruptPayload(f"frame {frame.seq}: payload checksum mismatch")
+        if frame.height % SIZE_MULTIPLE or frame.width % SIZE_MULTIPLE:
+            raise CorruptPayload(f"frame size {frame.height}x{frame.width} is not a multiple of 64")
+        t = {}
+        t0 = time.perf_counter()
+        eb = self.model.backbone.entropy_bottleneck
+        z_shape = (1, *hyper_shape(frame.height, frame.width, self.model.cfg.backbone))
+        z_hat = eb.dequantize(eb.decompress(body[:z_len], z_shape))
+        t1 = time.perf_counter()
+        if frame.refresh:
+            self.memory.clear()
+        ratio = None if ratio_code == _THRESHOLD else ratio_code / 10000
+        cs = self.model.coding_state(z_hat, self.memory.tensor(), state, self.camera, ratio,
+                                     timings=t)
+        if cs.checksum != frame.state_checksum:
+            self.reset()
+            raise StateMismatch(
+                f"frame {frame.seq}: coding-state checksum {cs.checksum:#010x} != "
+                f"encoder's {frame.state_checksum:#010x} (memory, robot state or model differ)")
+        t2 = time.perf_counter()
+        gc = self.model.backbone.gaussian_conditional
+        keep = cs.mask.reshape(-1)
+        symbols = np.zeros(keep.size, dtype=np.int64)
+        symbols[keep] = gc.decompress(body[z_len:], cs.indexes.reshape(-1)[keep])
+        t3 = time.perf_counter()
+        image = self.model.synthesize(masked_y_hat(symbols, cs.means, cs.mask))
+        t4 = time.perf_counter()
+        self.memory.push(cs.u)
+        self._last_seq = frame.seq
+        self.last_state = cs
+        t.update(hyper_entropy_dec_ms=(t1 - t0) * 1e3, entropy_dec_ms=(t3 - t2) * 1e3,
+                 main_dec_ms=(t4 - t3) * 1e3, decode_ms=(t4 - t0) * 1e3)
+        self.last_timings = t
+        return image
+
+    def _header(self, payload: bytes):
+        if len(payload) < _HEADER.size:
+            raise CorruptPayload(f"payload of {len(payload)} bytes is shorter than its header")
+        version, flags, ratio_code, z_len, crc = _HEADER.unpack_from(payload)
+        if version != PAYLOAD_VERSION:
+            raise CorruptPayload(f"payload version {version}, this decoder reads {PAYLOAD_VERSION}")
+        if (flags & 1) != (self.model.selector is not None):
+            raise CorruptPayload("payload masking flag does not match the model")
+        if ratio_code != _THRESHOLD and ratio_code > 10000:
+            raise CorruptPayload(f"mask ratio code {ratio_code} out of range")
+        if _HEADER.size + z_len > len(payload):
+            raise CorruptPayload(f"hyper-latent length {z_len} exceeds the payload")
+        return version, flags, ratio_code, z_len, crc
+
+
+class HyperpriorEncoder(SparcEncoder):
+    codec_name = "hyperprior"
+
+
+class HyperpriorDecoder(SparcDecoder):
+    codec_name = "hyperprior"
