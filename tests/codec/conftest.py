@@ -1,6 +1,6 @@
 import pytest
 
-from codec.samples import natural_image
+from codec.baselines.synthetic import synthetic_frame
 from codec.zoo import initial_model
 
 
@@ -16,7 +16,7 @@ def hyperprior_model():
 
 @pytest.fixture
 def image():
-    return natural_image(128)
+    return synthetic_frame(128, 128)
 
 
 @pytest.fixture(scope="session")

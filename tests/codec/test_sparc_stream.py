@@ -19,7 +19,7 @@ from codec.api import (
 )
 from codec.learned import SparcDecoder, SparcEncoder
 from codec.registry import make_encoder
-from codec.samples import natural_image
+from codec.baselines.synthetic import synthetic_frame
 from sparc_stream.wire import Frame, pack, unpack
 
 STATE = np.linspace(-1, 1, 9).astype(np.float32)
@@ -33,7 +33,7 @@ def test_round_trip_equals_the_models_own_reconstruction(sparc_model):
     enc, dec = _pair(sparc_model, camera=1, mask_ratio=0.5)
     memory = None
     for t in range(3):
-        img = natural_image(128, seed=t)
+        img = synthetic_frame(128, 128, t=t)
         frame = unpack(pack(enc.encode(img, STATE)), expect=Frame)
         out = dec.decode(frame, STATE)
         expected, cs = sparc_model.model.reconstruct(img, memory, STATE, 1, 0.5)
@@ -54,13 +54,13 @@ def test_masking_half_of_y_codes_half_the_symbols_and_fewer_bytes(costly_model, 
 
 def test_256_images_work(sparc_model):
     enc, dec = _pair(sparc_model)
-    img = natural_image(256)
+    img = synthetic_frame(256, 256)
     assert dec.decode(enc.encode(img)).shape == (256, 256, 3)
 
 
 def test_decoding_in_another_process_with_other_thread_count_is_identical(sparc_model, tmp_path):
     enc = SparcEncoder(sparc_model, mask_ratio=0.3)
-    imgs = [natural_image(128, seed=s) for s in range(2)]
+    imgs = [synthetic_frame(128, 128, t=s) for s in range(2)]
     frames = [enc.encode(im, STATE) for im in imgs]
     expected = SparcDecoder(sparc_model, mask_ratio=0.3)
     pixels = [expected.decode(f, STATE) for f in frames]
@@ -90,10 +90,10 @@ def test_decoding_in_another_process_with_other_thread_count_is_identical(sparc_
 
 def test_corrupt_decoder_memory_is_detected(sparc_model):
     enc, dec = _pair(sparc_model)
-    dec.decode(enc.encode(natural_image(128, 0), STATE), STATE)
+    dec.decode(enc.encode(synthetic_frame(128, 128, t=0), STATE), STATE)
     dec.memory.items[-1] = dec.memory.items[-1] + 1e-3
     with pytest.raises(StateMismatch):
-        dec.decode(enc.encode(natural_image(128, 1), STATE), STATE)
+        dec.decode(enc.encode(synthetic_frame(128, 128, t=1), STATE), STATE)
 
 
 def test_wrong_robot_state_on_the_decoder_is_detected(sparc_model, image):
@@ -105,12 +105,12 @@ def test_wrong_robot_state_on_the_decoder_is_detected(sparc_model, image):
 
 def test_missing_frame_raises_gap_and_refresh_recovers(sparc_model):
     enc, dec = _pair(sparc_model)
-    dec.decode(enc.encode(natural_image(128, 0)))
-    enc.encode(natural_image(128, 1))  # lost on the way
+    dec.decode(enc.encode(synthetic_frame(128, 128, t=0)))
+    enc.encode(synthetic_frame(128, 128, t=1))  # lost on the way
     with pytest.raises(StreamGap):
-        dec.decode(enc.encode(natural_image(128, 2)))
+        dec.decode(enc.encode(synthetic_frame(128, 128, t=2)))
     enc.request_refresh()
-    frame = enc.encode(natural_image(128, 3))
+    frame = enc.encode(synthetic_frame(128, 128, t=3))
     assert frame.refresh and frame.depends_on == ()
     assert dec.decode(frame).shape == (128, 128, 3)
 
