@@ -34,7 +34,8 @@ DEC_STAGES = ("hyper_entropy_dec_ms", "hyper_dec_ms", "mask_ms", "entropy_dec_ms
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default="sparc", help="zoo name or .safetensors path of a SPARC model")
+    p.add_argument("--model", default="sparc",
+                   help="zoo name or .safetensors path of a SPARC model")
     p.add_argument("--sizes", type=int, nargs="+", default=[128, 256], help="square image sizes")
     p.add_argument("--ratios", type=float, nargs="+", default=[0.0, 0.5, 0.9],
                    help="mask ratios of the SPARC rows (fraction of y entries dropped)")
@@ -58,9 +59,9 @@ def backbone_only(loaded: LoadedModel) -> LoadedModel:
 def _frames(size: int, n: int, source: pathlib.Path | None) -> list[np.ndarray]:
     if source is None:
         return [synthetic_frame(size, size, t=t) for t in range(n)]
-    from sparc_stream.dataset import read_demos
-
     import cv2
+
+    from sparc_stream.dataset import read_demos
 
     demo = next(iter(read_demos(source)))
     cam = next(iter(demo.images.values()))

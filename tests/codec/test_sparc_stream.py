@@ -17,9 +17,9 @@ from codec.api import (
     StreamGap,
     UnknownCodec,
 )
+from codec.baselines.synthetic import synthetic_frame
 from codec.learned import SparcDecoder, SparcEncoder
 from codec.registry import make_encoder
-from codec.baselines.synthetic import synthetic_frame
 from sparc_stream.wire import Frame, pack, unpack
 
 STATE = np.linspace(-1, 1, 9).astype(np.float32)
@@ -160,3 +160,18 @@ def test_hyperprior_codes_every_entry(hyperprior_model, image):
     frame = make_encoder("hyperprior", model=hyperprior_model).encode(image)
     assert frame.timings["coded_symbols"] == frame.timings["total_symbols"]
     assert json.loads(json.dumps(frame.timings))  # timings are plain numbers
+
+
+def test_coded_bytes_track_the_models_estimated_bits(costly_model):
+    """At 256x256 (12k y entries at M=192 is the paper's 16x16 latent), the bytes of y and z
+    stay within 2 % of the entropy model's -log2 p, plus a word per bitstream."""
+    import torch
+
+    img = synthetic_frame(256, 256)
+    frame = SparcEncoder(costly_model, mask_ratio=0.0).encode(img, STATE)
+    x = torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255
+    with torch.no_grad():
+        out = costly_model.model.backbone.eval()(x)
+    est_bytes = sum(-torch.log2(lik).sum().item() for lik in out["likelihoods"].values()) / 8
+    assert est_bytes > 1000  # a realistic amount of information, not a trivial stream
+    assert abs(frame.latent_bytes - est_bytes) <= 0.02 * est_bytes + 8

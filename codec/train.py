@@ -1,0 +1,191 @@
+"""Training of the learned codec.
+
+Stage ``backbone``: rate-distortion training of the mean-scale hyperprior on camera
+frames recorded with `sparc record` (every camera, one codec for all, paper App. A):
+``loss = lambda * 255^2 * MSE + bpp``. The SPARC phases (decoder warm-up on the
+policy's action loss, then joint training with the tilted rate loss) build on the
+same loop and checkpoint format.
+
+Checkpoints are safetensors (model and optimizer) plus a JSON sidecar; `--resume`
+continues from the newest one.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import pathlib
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from codec.models import bpp
+from codec.sparc import SPARC, SparcConfig
+from codec.zoo import save as save_zoo
+from codec.zoo import weights_hash
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class BackboneTrainConfig:
+    data: list[str] = field(default_factory=list, metadata={"help": "HDF5 demo files"})
+    out: str = field(default="runs/codec_backbone", metadata={"help": "output directory"})
+    N: int = field(default=64, metadata={"help": "transform channels (and channels of z)"})
+    M: int = field(default=96, metadata={"help": "channels of the latent y"})
+    lmbda: float = field(default=0.004, metadata={"help": "rate-distortion trade-off lambda"})
+    steps: int = field(default=4000, metadata={"help": "optimizer steps"})
+    batch: int = field(default=8, metadata={"help": "frames per step"})
+    lr: float = field(default=3e-4, metadata={"help": "peak learning rate (AdamW)"})
+    min_lr: float = field(default=1e-6, metadata={"help": "cosine schedule floor"})
+    frame_stride: int = field(default=2, metadata={"help": "use every k-th frame of a demo"})
+    val_frames: int = field(default=64, metadata={"help": "held-out frames for bpp/PSNR"})
+    checkpoint_every: int = field(default=250, metadata={"help": "steps between checkpoints"})
+    threads: int = field(default=0, metadata={"help": "torch threads (0: torch's default)"})
+    seed: int = field(default=0, metadata={"help": "random seed"})
+    resume: bool = field(default=False, metadata={"help": "continue from out/last.safetensors"})
+    ship: str = field(default="", metadata={"help": "also write the final model to this zoo path"})
+
+    def validate(self) -> None:
+        if not self.data:
+            raise ValueError("--data: give at least one HDF5 demo file")
+        for name in ("steps", "batch", "N", "M", "frame_stride"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"--{name} must be positive, got {getattr(self, name)}")
+        if self.lmbda <= 0:
+            raise ValueError(f"--lmbda must be positive, got {self.lmbda}")
+
+
+def load_frames(paths: list[str], stride: int) -> np.ndarray:
+    """All cameras' frames of every demo, every ``stride``-th step: (n, H, W, 3) uint8."""
+    from sparc_stream.dataset import iter_demos
+
+    frames = []
+    for path in paths:
+        for demo in iter_demos(path):
+            for images in demo.images.values():
+                frames.append(images[::stride])
+    if not frames:
+        raise ValueError(f"no frames in {paths}")
+    return np.concatenate(frames)
+
+
+def _to_tensor(frames: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0
+
+
+def rd_loss(out: dict, x: torch.Tensor, lmbda: float) -> tuple[torch.Tensor, dict]:
+    n_pix = x.shape[2] * x.shape[3]
+    rate = bpp(out["likelihoods"], n_pix).mean()
+    mse = torch.mean((out["x_hat"] - x) ** 2)
+    loss = lmbda * 255.0**2 * mse + rate
+    return loss, {"bpp": rate.item(), "mse": mse.item(), "loss": loss.item()}
+
+
+@torch.no_grad()
+def evaluate(model: SPARC, frames: np.ndarray) -> dict:
+    """Estimated bpp and PSNR of the rounded (inference) path on held-out frames."""
+    model.eval()
+    rates, psnrs = [], []
+    for i in range(0, len(frames), 16):
+        x = _to_tensor(frames[i:i + 16])
+        out = model.backbone(x)
+        rates.append(bpp(out["likelihoods"], x.shape[2] * x.shape[3]))
+        mse = ((out["x_hat"].clamp(0, 1) - x) ** 2).flatten(1).mean(1)
+        psnrs.append(10 * torch.log10(1.0 / mse.clamp_min(1e-10)))
+    model.train()
+    return {"bpp": torch.cat(rates).mean().item(), "psnr": torch.cat(psnrs).mean().item()}
+
+
+def _lr(cfg: BackboneTrainConfig, step: int) -> float:
+    warm = min(1.0, (step + 1) / 100)
+    cos = 0.5 * (1 + math.cos(math.pi * min(step, cfg.steps) / cfg.steps))
+    return warm * (cfg.min_lr + (cfg.lr - cfg.min_lr) * cos)
+
+
+def _save_checkpoint(out: pathlib.Path, model, opt, step: int, cfg, history) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()},
+              str(out / "last.safetensors"))
+    opt_state = {}
+    for i, st in enumerate(opt.state.values()):
+        for k, v in st.items():
+            if torch.is_tensor(v):
+                opt_state[f"{i}.{k}"] = v.contiguous()
+    save_file(opt_state, str(out / "last.optim.safetensors"))
+    meta = {"step": step, "config": asdict(cfg), "history": history}
+    (out / "last.json").write_text(json.dumps(meta, indent=2))
+
+
+def _load_checkpoint(out: pathlib.Path, model, opt) -> tuple[int, list]:
+    model.load_state_dict(load_file(str(out / "last.safetensors")))
+    meta = json.loads((out / "last.json").read_text())
+    saved = load_file(str(out / "last.optim.safetensors"))
+    params = [p for g in opt.param_groups for p in g["params"]]
+    for i, p in enumerate(params):
+        if f"{i}.exp_avg" in saved:
+            opt.state[p] = {k.split(".", 1)[1]: v for k, v in saved.items()
+                            if k.startswith(f"{i}.")}
+    return meta["step"], meta["history"]
+
+
+def train_backbone(cfg: BackboneTrainConfig) -> dict:
+    cfg.validate()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    out = pathlib.Path(cfg.out)
+    frames = load_frames(cfg.data, cfg.frame_stride)
+    order = rng.permutation(len(frames))
+    val, train = frames[order[:cfg.val_frames]], frames[order[cfg.val_frames:]]
+    log.info("%d training frames, %d held out, %s", len(train), len(val), frames.shape[1:])
+    model = SPARC(SparcConfig(N=cfg.N, M=cfg.M, use_selector=False)).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=0.0)
+    step, history = 0, []
+    if cfg.resume and (out / "last.safetensors").exists():
+        step, history = _load_checkpoint(out, model, opt)
+        log.info("resumed at step %d", step)
+    t0 = time.time()
+    bar = tqdm(total=cfg.steps, initial=step, desc="train codec backbone", unit="step")
+    while step < cfg.steps:
+        batch = _to_tensor(train[rng.integers(0, len(train), cfg.batch)])
+        for g in opt.param_groups:
+            g["lr"] = _lr(cfg, step)
+        loss, stats = rd_loss(model.backbone(batch), batch, cfg.lmbda)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        step += 1
+        bar.update(1)
+        bar.set_postfix(bpp=f"{stats['bpp']:.3f}", mse=f"{stats['mse']:.5f}")
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            ev = evaluate(model, val)
+            history.append({"step": step, **stats, "val_bpp": ev["bpp"], "val_psnr": ev["psnr"],
+                            "wall_s": time.time() - t0})
+            log.info("step %d: val bpp %.4f, PSNR %.2f dB", step, ev["bpp"], ev["psnr"])
+            _save_checkpoint(out, model, opt, step, cfg, history)
+    bar.close()
+    final = evaluate(model, val)
+    result = {"steps": step, "val": final, "history": history,
+              "weights_hash": weights_hash(model.state_dict())}
+    if cfg.ship:
+        model.eval()
+        model.update()
+        manifest = {
+            "model_id": f"hyperprior-N{cfg.N}M{cfg.M}-l{cfg.lmbda:g}-s{step}",
+            "trained": True, "stage": "backbone",
+            "how": {"command": "sparc train codec --stage backbone", **asdict(cfg)},
+            "frames": {"train": int(len(train)), "held_out": int(len(val)),
+                       "size": list(frames.shape[1:3])},
+            "held_out_estimate": final, "wall_s_this_run": time.time() - t0,
+        }
+        save_zoo(model, pathlib.Path(cfg.ship), manifest)
+        log.info("shipped %s", cfg.ship)
+    return result

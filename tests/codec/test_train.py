@@ -1,0 +1,39 @@
+"""The backbone trainer on a tiny recorded-layout file: checkpoints resume,
+the shipped model loads from the zoo path and codes real bytes."""
+
+import json
+
+import numpy as np
+
+from codec.baselines.synthetic import synthetic_frame
+from codec.learned import HyperpriorDecoder, HyperpriorEncoder
+from codec.train import BackboneTrainConfig, train_backbone
+from codec.zoo import load
+from sparc_stream.dataset import DemoWriter
+
+
+def _demo_file(path, steps=12):
+    frames = np.stack([synthetic_frame(64, 64, t=t) for t in range(steps)])
+    with DemoWriter(path, {"env_name": "Lift"}) as w:
+        w.add("lift", "pick up the red cube", {"agentview": frames, "sideview": frames[::-1]},
+              np.zeros((steps, 9), np.float32), np.zeros((steps, 7), np.float32))
+
+
+def test_backbone_training_resumes_and_ships(tmp_path):
+    data = tmp_path / "demos.hdf5"
+    _demo_file(data)
+    cfg = BackboneTrainConfig(data=[str(data)], out=str(tmp_path / "run"), N=8, M=12, steps=6,
+                              batch=4, frame_stride=1, val_frames=4, checkpoint_every=3, lr=1e-3)
+    first = train_backbone(cfg)
+    assert first["steps"] == 6 and len(first["history"]) == 2
+    meta = json.loads((tmp_path / "run" / "last.json").read_text())
+    assert meta["step"] == 6
+
+    cfg.steps, cfg.resume, cfg.ship = 9, True, str(tmp_path / "zoo" / "bb.safetensors")
+    second = train_backbone(cfg)
+    assert second["steps"] == 9 and [h["step"] for h in second["history"]] == [3, 6, 9]
+
+    loaded = load(cfg.ship)
+    assert loaded.manifest["trained"] and loaded.manifest["weights_hash"] == loaded.weights_hash
+    frame = HyperpriorEncoder(loaded).encode(synthetic_frame(64, 64))
+    assert HyperpriorDecoder(loaded).decode(frame).shape == (64, 64, 3)
