@@ -1,0 +1,89 @@
+"""Asynchronous action chunking: the robot-side queue of future actions.
+
+The robot executes one action per control step from this queue and asks for a
+new observation to be answered when the queue falls to ``chunk_size_threshold`` of
+a chunk (LeRobot's async inference, SPARC's real-world setup: threshold 0.5).
+A chunk answering the observation taken at step ``t`` holds actions for steps
+``t, t+1, ...``; actions for steps already executed are dropped, and where an
+action is already queued for a step the two are aggregated.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+
+import numpy as np
+
+# old, new -> executed action (LeRobot's aggregate functions)
+AGGREGATE: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
+    "weighted_average": lambda old, new: 0.3 * old + 0.7 * new,
+    "latest_only": lambda old, new: new,
+    "average": lambda old, new: 0.5 * old + 0.5 * new,
+    "conservative": lambda old, new: 0.7 * old + 0.3 * new,
+}
+
+
+class ActionQueue:
+    """Thread-safe: the receiver thread calls :meth:`add_chunk`, the control loop the rest."""
+
+    def __init__(self, chunk_size: int, chunk_size_threshold: float = 0.5,
+                 aggregation: str = "weighted_average"):
+        if aggregation not in AGGREGATE:
+            raise ValueError(f"aggregation {aggregation!r} is not one of {sorted(AGGREGATE)}")
+        if not 0.0 <= chunk_size_threshold <= 1.0:
+            raise ValueError(f"chunk_size_threshold must be in [0, 1], got {chunk_size_threshold}")
+        if chunk_size <= 0:
+            raise ValueError(f"chunk_size must be positive, got {chunk_size}")
+        self.chunk_size = chunk_size
+        self.threshold = chunk_size_threshold
+        self._aggregate = AGGREGATE[aggregation]
+        self._actions: dict[int, np.ndarray] = {}
+        self._lock = threading.Lock()
+        self.next_step = 0  # the step the robot executes next
+        self.stalls = 0  # control steps with no action queued
+        self.dropped = 0  # received actions for steps already executed
+        self.stale_chunks = 0  # chunks with nothing left to execute
+
+    def __len__(self) -> int:
+        with self._lock:
+            return sum(1 for s in self._actions if s >= self.next_step)
+
+    def add_chunk(self, obs_step: int, actions: np.ndarray) -> int:
+        """Queue a chunk answering the observation of step ``obs_step``; returns actions kept."""
+        actions = np.asarray(actions, dtype=np.float32)
+        if actions.ndim != 2:
+            raise ValueError(f"an action chunk is 2-D (steps, dims), got shape {actions.shape}")
+        kept = 0
+        with self._lock:
+            for i, action in enumerate(actions):
+                step = obs_step + i
+                if step < self.next_step:
+                    self.dropped += 1
+                    continue
+                old = self._actions.get(step)
+                self._actions[step] = action if old is None else self._aggregate(old, action)
+                kept += 1
+            if kept == 0:
+                self.stale_chunks += 1
+        return kept
+
+    def pop(self) -> np.ndarray | None:
+        """The action for the current step (None counts a stall); advances the step."""
+        with self._lock:
+            action = self._actions.pop(self.next_step, None)
+            for s in [s for s in self._actions if s < self.next_step]:
+                del self._actions[s]
+            self.next_step += 1
+            if action is None:
+                self.stalls += 1
+            return action
+
+    def needs_observation(self) -> bool:
+        """True when the queue has fallen to the threshold fraction of a chunk."""
+        return len(self) <= self.threshold * self.chunk_size
+
+    def reset(self) -> None:
+        with self._lock:
+            self._actions.clear()
+            self.next_step = 0

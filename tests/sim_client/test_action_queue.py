@@ -1,0 +1,58 @@
+import numpy as np
+import pytest
+
+from sim_client.action_queue import ActionQueue
+
+
+def chunk(value, n=4, dims=2):
+    return np.full((n, dims), value, np.float32)
+
+
+def test_executes_in_order_and_counts_stalls():
+    q = ActionQueue(chunk_size=4)
+    assert q.pop() is None and q.stalls == 1  # nothing yet: step 0 stalls
+    q.add_chunk(1, np.arange(8, dtype=np.float32).reshape(4, 2))
+    assert [q.pop()[0] for _ in range(4)] == [0, 2, 4, 6]
+    assert q.pop() is None and q.stalls == 2
+
+
+def test_actions_for_executed_steps_are_dropped():
+    q = ActionQueue(chunk_size=4)
+    for _ in range(3):
+        q.pop()
+    assert q.add_chunk(1, chunk(1.0)) == 2  # steps 1, 2 already gone; 3, 4 kept
+    assert q.dropped == 2
+    assert q.add_chunk(0, chunk(1.0, n=2)) == 0 and q.stale_chunks == 1
+
+
+@pytest.mark.parametrize("mode, expected", [
+    ("latest_only", 1.0), ("average", 0.5), ("weighted_average", 0.7), ("conservative", 0.3),
+])
+def test_overlapping_chunks_are_aggregated(mode, expected):
+    q = ActionQueue(chunk_size=4, aggregation=mode)
+    q.add_chunk(0, chunk(0.0))
+    q.add_chunk(2, chunk(1.0))
+    assert [q.pop()[0] for _ in range(2)] == [0.0, 0.0]  # steps 0, 1: only the first chunk
+    assert q.pop()[0] == pytest.approx(expected)  # step 2: both
+    assert q.pop()[0] == pytest.approx(expected)
+    assert q.pop()[0] == 1.0 and q.pop()[0] == 1.0  # steps 4, 5: only the second
+
+
+def test_threshold_triggers_the_next_request():
+    q = ActionQueue(chunk_size=4, chunk_size_threshold=0.5)
+    assert q.needs_observation()
+    q.add_chunk(0, chunk(0.0))
+    assert not q.needs_observation()
+    q.pop()
+    assert not q.needs_observation()  # 3 left > 2
+    q.pop()
+    assert q.needs_observation()  # 2 left: half a chunk
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(ValueError, match="aggregation"):
+        ActionQueue(4, aggregation="median")
+    with pytest.raises(ValueError, match="threshold"):
+        ActionQueue(4, chunk_size_threshold=2.0)
+    with pytest.raises(ValueError, match="2-D"):
+        ActionQueue(4).add_chunk(0, np.zeros(3))
