@@ -1,15 +1,23 @@
 """The versioned msgpack wire format. Never pickle.
 
-Every message is a msgpack map ``{"v": PROTOCOL_VERSION, "t": <type>, ...fields}``.
-numpy arrays travel as a msgpack ext (code 1) holding ``[dtype, shape, bytes]``
-with a whitelist of dtypes; object dtypes are refused. Decoding checks the
-version, the type, every field's presence and type and the size limits, and
-raises a :class:`WireError` subclass naming what is wrong.
+Every message is a msgpack map ``{"v": PROTOCOL_VERSION, "t": <type>, ...fields}``
+whose fields are those of a frozen dataclass below, in declaration order.
+numpy arrays travel as a msgpack ext (code 1) holding ``[dtype, shape, bytes]``,
+little-endian, with a whitelist of dtypes; object dtypes are refused.
+
+A message is checked when it is built, on either end: field types and size
+limits (from the annotations), then the message's own ``validate()`` (shapes,
+ranges, names). Decoding also checks the version, the type and the set of
+fields, and every failure raises a :class:`WireError` subclass whose
+``reason`` is a short tag for telemetry counters. Decoded arrays are read-only
+views of the received bytes.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 import typing
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -17,68 +25,212 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
+from sparc_stream import keys
+from sparc_stream.types import ACTION_DIM
+
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_ARRAY_BYTES = 32 * 1024 * 1024
-MAX_STR = 4096
+MAX_STR = 4096  # characters in one string field
+MAX_ITEMS = 4096  # entries in one list or map field
+MAX_IMAGE_SIDE = 8192
+MAX_CHUNK = 1024  # actions in one chunk
+MAX_STATE = 1024  # entries of the robot state
 _NDARRAY_EXT = 1
-_DTYPES = {"uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "float16", "float32",
-           "float64", "bool"}
+_DTYPES = frozenset({"uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "float16",
+                     "float32", "float64", "bool"})
+_INT_MIN, _INT_END = -(2**63), 2**64  # what a msgpack int can hold
 
 
 class WireError(ValueError):
-    """A message could not be decoded; the text says why."""
+    """A message could not be decoded or built; the text says why."""
+
+    reason: ClassVar[str] = "malformed"
+
+
+class MalformedMessage(WireError):
+    """Not a msgpack map, trailing bytes, or a malformed array."""
 
 
 class TruncatedMessage(WireError):
-    pass
+    reason = "truncated"
+
+
+class Oversized(WireError):
+    """The message, or one of its fields, is over its size limit."""
+
+    reason = "oversized"
 
 
 class UnknownVersion(WireError):
-    pass
+    reason = "version"
 
 
 class UnknownMessageType(WireError):
-    pass
+    reason = "type"
+
+
+class WrongMessageType(WireError):
+    """A valid message of another type than the topic carries."""
+
+    reason = "wrong_type"
 
 
 class FieldError(WireError):
-    """A field is missing, of the wrong type, oversized or of the wrong shape."""
+    """A field is missing, unknown, of the wrong type or out of range."""
+
+    reason = "field"
 
 
-def _ext_default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.name not in _DTYPES:
-            raise TypeError(f"dtype {obj.dtype} cannot go on the wire")
-        arr = np.ascontiguousarray(obj)
-        body = msgpack.packb([arr.dtype.name, list(arr.shape), arr.tobytes()], use_bin_type=True)
-        return msgpack.ExtType(_NDARRAY_EXT, body)
-    if isinstance(obj, np.generic):
-        return obj.item()
-    raise TypeError(f"{type(obj).__name__} cannot go on the wire")
+class ShapeError(FieldError):
+    """An array has the wrong dtype or shape."""
+
+    reason = "shape"
 
 
-def _ext_hook(code: int, data: bytes) -> Any:
+# ---------------------------------------------------------------- arrays
+
+
+def _pack_array(obj: Any) -> msgpack.ExtType:
+    if not isinstance(obj, np.ndarray):
+        raise TypeError(f"{type(obj).__name__} cannot go on the wire")
+    arr = np.ascontiguousarray(obj, dtype=obj.dtype.newbyteorder("<"))
+    body = msgpack.packb([arr.dtype.name, list(arr.shape), arr.tobytes()], use_bin_type=True)
+    return msgpack.ExtType(_NDARRAY_EXT, body)
+
+
+def _unpack_array(code: int, data: bytes) -> np.ndarray:
     if code != _NDARRAY_EXT:
-        raise FieldError(f"unknown msgpack ext type {code}")
+        raise MalformedMessage(f"unknown msgpack ext type {code}")
     try:
-        dtype, shape, raw = msgpack.unpackb(data, raw=False)
-    except (ValueError, msgpack.UnpackException) as e:
-        raise FieldError(f"malformed array: {e}") from e
-    if dtype not in _DTYPES:
-        raise FieldError(f"array dtype {dtype!r} is not allowed")
-    if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
-        raise FieldError(f"array shape {shape!r} is malformed")
+        dtype, shape, raw = msgpack.unpackb(data, raw=False, use_list=True)
+    except (ValueError, TypeError) as e:  # msgpack's errors are ValueErrors; TypeError: not 3
+        raise MalformedMessage(f"malformed array: {e}") from e
+    if not isinstance(dtype, str) or dtype not in _DTYPES:
+        raise ShapeError(f"array dtype {dtype!r} is not allowed on the wire")
+    if not (isinstance(shape, list) and len(shape) <= 8
+            and all(type(s) is int and s >= 0 for s in shape)):
+        raise ShapeError(f"array shape {shape!r} is malformed")
+    if not isinstance(raw, bytes):
+        raise MalformedMessage(f"array data is a {type(raw).__name__}, not bytes")
     if len(raw) > MAX_ARRAY_BYTES:
-        raise FieldError(f"array of {len(raw)} bytes exceeds {MAX_ARRAY_BYTES}")
-    expected = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+        raise Oversized(f"array of {len(raw)} bytes exceeds {MAX_ARRAY_BYTES}")
+    dt = np.dtype(dtype).newbyteorder("<")
+    expected = math.prod(shape) * dt.itemsize  # Python ints: a crafted shape cannot overflow
     if expected != len(raw):
-        raise FieldError(f"array of shape {shape} {dtype} needs {expected} bytes, got {len(raw)}")
-    return np.frombuffer(raw, dtype=dtype).reshape(shape)
+        raise ShapeError(f"array of shape {shape} {dtype} needs {expected} bytes, got {len(raw)}")
+    arr = np.frombuffer(raw, dtype=dt).reshape(shape)
+    if dtype == "bool" and raw and np.frombuffer(raw, np.uint8).max() > 1:
+        raise ShapeError("bool array holds bytes other than 0 and 1")
+    return arr.astype(arr.dtype.newbyteorder("="), copy=False)
+
+
+# ---------------------------------------------------------------- field checks
+
+
+def _check(where: str, tp: Any, v: Any) -> Any:
+    """Check ``v`` against annotation ``tp``; return it normalised (tuples, Python scalars)."""
+    origin = typing.get_origin(tp)
+    if tp is bool:
+        ok = isinstance(v, (bool, np.bool_))
+        v = bool(v) if ok else v
+    elif tp is int:
+        ok = isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+        if ok:
+            v = int(v)
+            if not _INT_MIN <= v < _INT_END:
+                raise Oversized(f"{where}: integer {v} does not fit in 64 bits")
+    elif tp is float:
+        ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+        v = float(v) if ok else v
+    elif tp is str:
+        ok = isinstance(v, str)
+        if ok and len(v) > MAX_STR:
+            raise Oversized(f"{where}: string of {len(v)} characters exceeds {MAX_STR}")
+    elif tp is bytes:
+        ok = isinstance(v, (bytes, bytearray, memoryview))
+        v = bytes(v) if ok else v
+        if ok and len(v) > MAX_ARRAY_BYTES:
+            raise Oversized(f"{where}: {len(v)} bytes exceed {MAX_ARRAY_BYTES}")
+    elif tp is np.ndarray:
+        ok = isinstance(v, np.ndarray)
+        if ok and v.dtype.name not in _DTYPES:
+            raise ShapeError(f"{where}: dtype {v.dtype} cannot go on the wire")
+        if ok and v.nbytes > MAX_ARRAY_BYTES:
+            raise Oversized(f"{where}: array of {v.nbytes} bytes exceeds {MAX_ARRAY_BYTES}")
+    elif origin is tuple:
+        ok = isinstance(v, (list, tuple))
+        if ok:
+            _check_len(where, v)
+            inner = typing.get_args(tp)[0]
+            v = tuple(_check(where, inner, x) for x in v)
+    elif origin is dict:
+        ok = isinstance(v, dict)
+        if ok:
+            _check_len(where, v)
+            kt, vt = typing.get_args(tp)
+            v = {_check(where, kt, k): _check(where, vt, x) for k, x in v.items()}
+    else:
+        raise TypeError(f"{where}: unsupported annotation {tp}")
+    if not ok:
+        raise FieldError(f"{where}: expected {_name(tp)}, got {type(v).__name__}")
+    return v
+
+
+def _check_len(where: str, v: Any) -> None:
+    if len(v) > MAX_ITEMS:
+        raise Oversized(f"{where}: {len(v)} entries exceed {MAX_ITEMS}")
+
+
+def _name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp)
+
+
+def _array(where: str, a: np.ndarray, dtype: str, ndim: int) -> None:
+    if a.dtype.name != dtype or a.ndim != ndim:
+        raise ShapeError(f"{where}: expected a {ndim}-D {dtype} array, got {a.ndim}-D {a.dtype}")
+
+
+def _positive(where: str, v: int, limit: int) -> None:
+    if not 0 < v <= limit:
+        raise FieldError(f"{where}: {v} is not in 1..{limit}")
+
+
+def _non_negative(where: str, v: int) -> None:
+    if v < 0:
+        raise FieldError(f"{where}: {v} is negative")
+
+
+def _finite(where: str, a: np.ndarray) -> None:
+    if not np.isfinite(a).all():
+        raise FieldError(f"{where}: holds NaN or infinite values")
+
+
+def _name_field(where: str, name: str, allow_empty: bool = False) -> None:
+    if allow_empty and name == "":
+        return
+    try:
+        keys.check_name(name, where)
+    except keys.InvalidName as e:
+        raise FieldError(str(e)) from e
+
+
+# ---------------------------------------------------------------- messages
+
+
+@functools.cache
+def _fields(cls: type) -> tuple[tuple[str, Any, bool], ...]:
+    """(name, annotation, required) for each field of a message class."""
+    hints = typing.get_type_hints(cls)
+    return tuple(
+        (f.name, hints[f.name],
+         f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+        for f in dataclasses.fields(cls)
+    )
 
 
 class Message:
-    """Base of every wire message: a dataclass with a ``TYPE`` tag."""
+    """Base of every wire message: a frozen dataclass with a ``TYPE`` tag."""
 
     TYPE: ClassVar[str] = ""
     _registry: ClassVar[dict[str, type[Message]]] = {}
@@ -86,106 +238,110 @@ class Message:
     def __init_subclass__(cls, **kw):
         super().__init_subclass__(**kw)
         if cls.TYPE:
+            if cls.TYPE in Message._registry:
+                raise TypeError(f"message type {cls.TYPE!r} is defined twice")
             Message._registry[cls.TYPE] = cls
+
+    def __post_init__(self) -> None:
+        for name, tp, _ in _fields(type(self)):
+            object.__setattr__(self, name, _check(f"{self.TYPE}.{name}", tp, getattr(self, name)))
+        self.validate()
+
+    def validate(self) -> None:
+        """Value checks beyond the annotations; raise a :class:`FieldError`."""
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return all(_same(getattr(self, n), getattr(other, n)) for n, _, _ in _fields(type(self)))
+
+    __hash__ = None  # type: ignore[assignment]  # arrays and dicts make messages unhashable
 
     def to_bytes(self) -> bytes:
         return pack(self)
 
+    @classmethod
+    def from_bytes(cls, data: bytes | bytearray | memoryview) -> typing.Self:
+        return unpack(data, expect=cls)  # type: ignore[return-value]
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype == b.dtype
+                and np.array_equal(a, b))
+    return a == b
+
 
 def pack(msg: Message) -> bytes:
     body = {"v": PROTOCOL_VERSION, "t": msg.TYPE}
-    for f in dataclasses.fields(msg):  # type: ignore[arg-type]
-        v = getattr(msg, f.name)
-        body[f.name] = list(v) if isinstance(v, tuple) else v
-    return msgpack.packb(body, default=_ext_default, use_bin_type=True)
+    body.update((name, getattr(msg, name)) for name, _, _ in _fields(type(msg)))
+    data = msgpack.packb(body, default=_pack_array, use_bin_type=True)
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise Oversized(f"{msg.TYPE} message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    return data
+
+
+def _decode(data: bytes) -> Any:
+    # A streaming Unpacker with fixed limits tells "incomplete" (OutOfData) apart from
+    # "over a limit" (ValueError); unpackb derives its limits from len(data) and blurs the two.
+    # Arrays stay raw ExtTypes until the version and type are known (_build decodes them), so
+    # a message of another protocol version is reported as such, not as a malformed array.
+    u = msgpack.Unpacker(raw=False, ext_hook=msgpack.ExtType, strict_map_key=True,
+                         max_buffer_size=MAX_MESSAGE_BYTES, max_str_len=4 * MAX_STR,
+                         max_bin_len=MAX_ARRAY_BYTES, max_array_len=MAX_ITEMS,
+                         max_map_len=MAX_ITEMS, max_ext_len=MAX_ARRAY_BYTES + 1024)
+    u.feed(data)
+    try:
+        body = u.unpack()
+    except msgpack.OutOfData as e:
+        raise TruncatedMessage(f"truncated message ({len(data)} bytes)") from e
+    except ValueError as e:  # msgpack's FormatError, StackError and limit errors
+        if "exceeds max_" in str(e):
+            raise Oversized(f"field over its size limit: {e}") from e
+        raise MalformedMessage(f"not a msgpack message: {e}") from e
+    if u.tell() != len(data):
+        raise MalformedMessage(f"{len(data) - u.tell()} trailing bytes after the message")
+    return body
 
 
 def unpack(data: bytes | bytearray | memoryview, expect: type[Message] | None = None) -> Message:
     """Decode one message; ``expect`` pins its type (a frame topic only takes frames)."""
     data = bytes(data)
     if len(data) > MAX_MESSAGE_BYTES:
-        raise FieldError(f"message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+        raise Oversized(f"message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
     if not data:
         raise TruncatedMessage("empty message")
-    try:
-        body = msgpack.unpackb(data, raw=False, ext_hook=_ext_hook, strict_map_key=True,
-                               max_str_len=MAX_ARRAY_BYTES, max_bin_len=MAX_ARRAY_BYTES)
-    except msgpack.OutOfData as e:
-        raise TruncatedMessage(f"truncated message ({len(data)} bytes)") from e
-    except msgpack.ExtraData as e:
-        raise FieldError("trailing bytes after the message") from e
-    except (ValueError, msgpack.UnpackException, TypeError) as e:
-        if isinstance(e, WireError):
-            raise
-        raise FieldError(f"not a msgpack message: {e}") from e
+    body = _decode(data)
     if not isinstance(body, dict):
-        raise FieldError(f"message is a {type(body).__name__}, expected a map")
+        raise MalformedMessage(f"message is a {type(body).__name__}, expected a map")
     version = body.pop("v", None)
-    if version != PROTOCOL_VERSION:
+    if version != PROTOCOL_VERSION or type(version) is not int:
         raise UnknownVersion(f"protocol version {version!r}, this build speaks {PROTOCOL_VERSION}")
     mtype = body.pop("t", None)
     cls = Message._registry.get(mtype) if isinstance(mtype, str) else None
     if cls is None:
         raise UnknownMessageType(f"unknown message type {mtype!r}")
     if expect is not None and cls is not expect:
-        raise UnknownMessageType(f"expected a {expect.TYPE!r} message, got {mtype!r}")
+        raise WrongMessageType(f"expected a {expect.TYPE!r} message, got {mtype!r}")
     return _build(cls, body)
 
 
 def _build(cls: type[Message], body: dict) -> Message:
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
-        if f.name not in body:
-            if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
-                continue
-            raise FieldError(f"{cls.TYPE}: missing field {f.name!r}")
-        kwargs[f.name] = _check(cls.TYPE, f.name, hints[f.name], body.pop(f.name))
-    if body:
-        raise FieldError(f"{cls.TYPE}: unknown fields {sorted(body)}")
-    msg = cls(**kwargs)
-    check = getattr(msg, "validate", None)
-    if check is not None:
-        check()
-    return msg
+    names = {name for name, _, _ in _fields(cls)}
+    unknown = sorted(repr(k) for k in body if k not in names)
+    if unknown:
+        raise FieldError(f"{cls.TYPE}: unknown fields {', '.join(unknown)}")
+    missing = [name for name, _, required in _fields(cls) if required and name not in body]
+    if missing:
+        raise FieldError(f"{cls.TYPE}: missing fields {missing}")
+    for name, tp, _ in _fields(cls):
+        v = body.get(name)
+        if tp is np.ndarray and isinstance(v, msgpack.ExtType):
+            body[name] = _unpack_array(v.code, v.data)
+    return cls(**body)
 
 
-def _check(mtype: str, name: str, tp: Any, v: Any) -> Any:
-    where = f"{mtype}.{name}"
-    origin = typing.get_origin(tp)
-    if tp is Any:
-        return v
-    if tp is bool:
-        ok = isinstance(v, bool)
-    elif tp is int:
-        ok = isinstance(v, int) and not isinstance(v, bool)
-    elif tp is float:
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool)
-        v = float(v) if ok else v
-    elif tp is str:
-        ok = isinstance(v, str) and len(v) <= MAX_STR
-    elif tp is bytes:
-        ok = isinstance(v, bytes)
-    elif tp is np.ndarray:
-        ok = isinstance(v, np.ndarray)
-    elif origin is tuple:
-        (inner, *_) = typing.get_args(tp)
-        ok = isinstance(v, list) and len(v) <= 4096
-        if ok:
-            v = tuple(_check(mtype, name, inner, x) for x in v)
-    elif origin is dict:
-        kt, vt = typing.get_args(tp)
-        ok = isinstance(v, dict) and len(v) <= 1024
-        if ok:
-            v = {_check(mtype, name, kt, k): _check(mtype, name, vt, x) for k, x in v.items()}
-    else:
-        raise TypeError(f"{where}: unsupported annotation {tp}")
-    if not ok:
-        raise FieldError(f"{where}: expected {getattr(tp, '__name__', tp)}, got {type(v).__name__}")
-    return v
-
-
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Frame(Message):
     """One encoded camera frame (edge -> server), also the file format of `sparc compress`."""
 
@@ -207,7 +363,128 @@ class Frame(Message):
     timings: dict[str, float] = field(default_factory=dict)
 
     def validate(self) -> None:
-        if not (0 < self.height <= 8192 and 0 < self.width <= 8192):
+        if not (0 < self.height <= MAX_IMAGE_SIDE and 0 < self.width <= MAX_IMAGE_SIDE):
             raise FieldError(f"frame: bad image size {self.height}x{self.width}")
-        if self.seq < 0:
-            raise FieldError(f"frame: negative seq {self.seq}")
+        _non_negative("frame.seq", self.seq)
+        _non_negative("frame.latent_bytes", self.latent_bytes)
+        _non_negative("frame.capture_ns", self.capture_ns)
+        if any(not 0 <= d < self.seq for d in self.depends_on):
+            raise FieldError(f"frame {self.seq}: depends_on {self.depends_on} holds a seq that "
+                             "is not an earlier frame")
+        _name_field("frame.robot", self.robot, allow_empty=True)
+        _name_field("frame.camera", self.camera, allow_empty=True)
+
+
+@dataclass(frozen=True, eq=False)
+class Obs(Message):
+    """One observation request (robot -> edge and server): everything but the images."""
+
+    TYPE: ClassVar[str] = "obs"
+    seq: int
+    capture_ns: int
+    robot: str
+    task: str
+    instruction: str
+    state: np.ndarray  # (state_dim,) float32, robomimic STATE_KEYS order
+    cameras: tuple[str, ...]  # the cameras whose frames complete this observation
+    height: int
+    width: int
+
+    def validate(self) -> None:
+        _non_negative("obs.seq", self.seq)
+        _non_negative("obs.capture_ns", self.capture_ns)
+        _name_field("obs.robot", self.robot)
+        _array("obs.state", self.state, "float32", 1)
+        _positive("obs.state length", self.state.shape[0], MAX_STATE)
+        _finite("obs.state", self.state)
+        if not self.cameras or len(set(self.cameras)) != len(self.cameras):
+            raise FieldError(f"obs.cameras must be non-empty and unique, got {self.cameras}")
+        for cam in self.cameras:
+            _name_field("obs.cameras", cam)
+        _positive("obs.height", self.height, MAX_IMAGE_SIDE)
+        _positive("obs.width", self.width, MAX_IMAGE_SIDE)
+
+
+@dataclass(frozen=True, eq=False)
+class RawFrame(Message):
+    """One uncompressed camera frame (robot -> edge on the same host)."""
+
+    TYPE: ClassVar[str] = "raw"
+    robot: str
+    camera: str
+    seq: int
+    capture_ns: int
+    image: np.ndarray  # HxWx3 uint8
+
+    def validate(self) -> None:
+        _name_field("raw.robot", self.robot)
+        _name_field("raw.camera", self.camera)
+        _non_negative("raw.seq", self.seq)
+        _non_negative("raw.capture_ns", self.capture_ns)
+        _array("raw.image", self.image, "uint8", 3)
+        h, w, c = self.image.shape
+        if c != 3:
+            raise ShapeError(f"raw.image: expected HxWx3, got shape {self.image.shape}")
+        _positive("raw.image height", h, MAX_IMAGE_SIDE)
+        _positive("raw.image width", w, MAX_IMAGE_SIDE)
+
+
+@dataclass(frozen=True, eq=False)
+class Actions(Message):
+    """An action chunk (server -> robot) answering observation ``obs_seq``."""
+
+    TYPE: ClassVar[str] = "actions"
+    robot: str
+    obs_seq: int
+    actions: np.ndarray  # (chunk, ACTION_DIM) float32
+    timings: dict[str, float]  # server stages, ms
+    server_id: str
+
+    def validate(self) -> None:
+        _name_field("actions.robot", self.robot)
+        _non_negative("actions.obs_seq", self.obs_seq)
+        _array("actions.actions", self.actions, "float32", 2)
+        chunk, dim = self.actions.shape
+        if dim != ACTION_DIM:
+            raise ShapeError(f"actions.actions: expected {ACTION_DIM} columns, got {dim}")
+        _positive("actions chunk length", chunk, MAX_CHUNK)
+        _finite("actions.actions", self.actions)  # a NaN must never reach a robot
+
+
+CONTROL_KINDS: tuple[str, ...] = ("refresh",)
+
+
+@dataclass(frozen=True, eq=False)
+class Control(Message):
+    """A request to the edge: ``refresh`` makes the next frame decode on its own."""
+
+    TYPE: ClassVar[str] = "control"
+    robot: str
+    camera: str  # "" for every camera
+    kind: str
+    reason: str
+    last_good_seq: int  # the last frame seq decoded on that stream, -1 for none
+
+    def validate(self) -> None:
+        _name_field("control.robot", self.robot)
+        _name_field("control.camera", self.camera, allow_empty=True)
+        if self.kind not in CONTROL_KINDS:
+            raise FieldError(f"control.kind {self.kind!r} is not one of {CONTROL_KINDS}")
+        if self.last_good_seq < -1:
+            raise FieldError(f"control.last_good_seq {self.last_good_seq} is below -1")
+
+
+@dataclass(frozen=True, eq=False)
+class Telemetry(Message):
+    """Counters and timing summaries of one process, published periodically."""
+
+    TYPE: ClassVar[str] = "telemetry"
+    source: str  # e.g. "edge:robot0"
+    counters: dict[str, int]
+    timings: dict[str, float]  # "<stage>_ms.p50", "<stage>_ms.p95", ...
+    ts: float  # wall-clock seconds since the epoch
+
+    def validate(self) -> None:
+        negative = sorted(k for k, v in self.counters.items() if v < 0)
+        if negative:
+            raise FieldError(f"telemetry: negative counters {negative}")

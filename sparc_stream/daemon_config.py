@@ -1,0 +1,209 @@
+"""Typed configs of the three daemons: ``sparc edge``, ``sparc server``, ``sparc sim``.
+
+Each is a dataclass whose fields carry their help text, so ``sparc edge --help``
+documents every option; a YAML/TOML file given with ``--config`` fills them and
+flags override the file (see :mod:`sparc_stream.config`). The Zenoh options
+are nested under ``zenoh`` in a file and are plain flags (``--mode``,
+``--connect``, ...) on the command line. ``validate()`` names the bad value.
+
+    add_dataclass_arguments(parser, EdgeConfig)
+    cfg = dataclass_from_args(EdgeConfig, args)
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+from dataclasses import dataclass, field
+from typing import Any
+
+from sparc_stream import keys
+from sparc_stream.config import ConfigError
+from sparc_stream.session import ZenohConfig
+from sparc_stream.types import CAMERAS
+
+AGGREGATIONS = ("weighted_average", "latest_only", "average", "conservative")
+RUN_MODES = ("realtime", "lockstep")
+SOURCES = ("zenoh", "opencv")
+MAX_SIDE = 4096
+
+
+def _opt(default: Any, help_: str, **meta: Any) -> Any:
+    if isinstance(default, dict):
+        return field(default_factory=lambda: dict(default), metadata={"help": help_, **meta})
+    return field(default=default, metadata={"help": help_, **meta})
+
+
+def _robot() -> Any:
+    return _opt("robot0", "robot name, the <robot> chunk of every key expression")
+
+
+def _cameras() -> Any:
+    return _opt(CAMERAS, "camera names, in the order the policy takes them")
+
+
+def _zenoh() -> Any:
+    return field(default_factory=ZenohConfig, metadata={"help": "Zenoh session options"})
+
+
+def _telemetry() -> Any:
+    return _opt(1.0, "seconds between telemetry messages on sparc/<robot>/telemetry")
+
+
+def _size(what: str) -> Any:
+    return _opt(128, f"image {what} in pixels of every camera stream")
+
+
+def _check_common(cfg: Any) -> None:
+    try:
+        keys.check_name(cfg.robot, "robot")
+        for cam in cfg.cameras:
+            keys.check_name(cam, "camera")
+    except keys.InvalidName as e:
+        raise ConfigError(str(e)) from e
+    if not cfg.cameras:
+        raise ConfigError("cameras: at least one camera is needed")
+    dupes = sorted({c for c in cfg.cameras if cfg.cameras.count(c) > 1})
+    if dupes:
+        raise ConfigError(f"cameras: {dupes} listed more than once")
+    _positive("telemetry_period_s", cfg.telemetry_period_s)
+    cfg.zenoh.validate()
+
+
+def _check_size(cfg: Any) -> None:
+    for name in ("image_height", "image_width"):
+        v = getattr(cfg, name)
+        if not 0 < v <= MAX_SIDE:
+            raise ConfigError(f"{name}={v} is not in 1..{MAX_SIDE}")
+
+
+def _positive(name: str, v: float) -> None:
+    if not (v > 0 and math.isfinite(v)):
+        raise ConfigError(f"{name}={v!r} must be a positive number")
+
+
+def _choice(name: str, v: str, choices: tuple[str, ...]) -> None:
+    if v not in choices:
+        raise ConfigError(f"{name}={v!r} is not one of {choices}")
+
+
+def _check_codec(cfg: Any) -> None:
+    if not cfg.codec or not cfg.codec.replace("_", "").replace("-", "").isalnum():
+        raise ConfigError(f"codec={cfg.codec!r} is not a codec name (letters, digits, _ and -)")
+    if cfg.threads < 1:
+        raise ConfigError(f"threads={cfg.threads} must be at least 1")
+
+
+@dataclass
+class EdgeConfig:
+    robot: str = _robot()
+    cameras: tuple[str, ...] = _cameras()
+    source: str = _opt("zenoh", "where frames come from: zenoh (the sim's raw topic, shared "
+                       "memory on one host) or opencv (VideoCapture devices)", choices=SOURCES)
+    opencv_sources: tuple[str, ...] = _opt((), "with --source opencv, one per camera: a device "
+                                           "index (0), a video file or a stream URL")
+    image_height: int = _size("height")
+    image_width: int = _size("width")
+    codec: str = _opt("hyperprior", "codec of every camera stream (a name from codec.registry: "
+                      "hyperprior, sparc, jpeg, webp, h264, ...)")
+    codec_options: dict[str, Any] = _opt({}, "codec options as KEY=VALUE, e.g. quality=80 crf=38")
+    codec_weights: str = _opt("", "weights file of a learned codec (empty: the shipped model)")
+    device: str = _opt("cpu", "torch device of the learned codec (cpu, cuda, cuda:1)")
+    threads: int = _opt(1, "torch CPU threads")
+    telemetry_period_s: float = _telemetry()
+    zenoh: ZenohConfig = _zenoh()
+
+    def validate(self) -> None:
+        _check_common(self)
+        _check_size(self)
+        _check_codec(self)
+        _choice("source", self.source, SOURCES)
+        if self.source == "opencv" and len(self.opencv_sources) != len(self.cameras):
+            raise ConfigError(f"source=opencv needs one opencv_sources entry per camera: "
+                              f"{len(self.opencv_sources)} for cameras {list(self.cameras)}")
+
+
+@dataclass
+class ServerConfig:
+    robot: str = _robot()
+    cameras: tuple[str, ...] = _cameras()
+    codec: str = _opt("hyperprior", "codec the edge uses; frames of another codec, model or "
+                      "weights are refused with the reason logged")
+    codec_options: dict[str, Any] = _opt({}, "decoder options as KEY=VALUE")
+    codec_weights: str = _opt("", "weights file of a learned codec (empty: the shipped model)")
+    policy: str = _opt("default", "policy to serve: default (the shipped flow-matching chunk "
+                       "policy) or another registered policy name")
+    policy_path: str = _opt("", "policy checkpoint (safetensors + manifest); empty: shipped")
+    policy_options: dict[str, Any] = _opt({}, "policy options as KEY=VALUE")
+    device: str = _opt("cpu", "torch device of the decoder and the policy (cpu, cuda, cuda:1)")
+    threads: int = _opt(1, "torch CPU threads")
+    server_id: str = _opt("", "id sent with every action chunk (empty: <hostname>-<pid>)")
+    max_obs_age_s: float = _opt(2.0, "drop an observation whose frames have not all arrived "
+                                "within this many seconds")
+    rerun: str = _opt("", "record decoded frames, masks, bit allocation and latency to this "
+                      ".rrd file (empty: off)")
+    telemetry_period_s: float = _telemetry()
+    zenoh: ZenohConfig = _zenoh()
+
+    def validate(self) -> None:
+        _check_common(self)
+        _check_codec(self)
+        _positive("max_obs_age_s", self.max_obs_age_s)
+        if self.rerun and not self.rerun.endswith(".rrd"):
+            raise ConfigError(f"rerun={self.rerun!r} must name a .rrd file")
+
+    def resolved_server_id(self) -> str:
+        return self.server_id or f"{socket.gethostname()}-{os.getpid()}"
+
+
+@dataclass
+class SimConfig:
+    robot: str = _robot()
+    task: str = _opt("Lift", "robosuite task (environment name)")
+    instruction: str = _opt("", "language instruction sent with every observation "
+                            "(empty: the task's default)")
+    cameras: tuple[str, ...] = _cameras()
+    image_height: int = _size("height")
+    image_width: int = _size("width")
+    control_freq: float = _opt(20.0, "control steps per second (robosuite control_freq)")
+    episodes: int = _opt(3, "episodes to run (ignored when --seeds is given)")
+    seeds: tuple[int, ...] = _opt((), "one episode per seed (empty: seeds 0..episodes-1)")
+    horizon: int = _opt(200, "control steps before an episode counts as failed")
+    chunk_size_threshold: float = _opt(0.5, "ask for the next chunk when the action queue "
+                                       "falls to this fraction of a chunk (0..1)")
+    aggregation: str = _opt("weighted_average", "how overlapping chunks merge: "
+                            + ", ".join(AGGREGATIONS), choices=AGGREGATIONS)
+    run_mode: str = _opt("realtime", "realtime: wall clock at the control rate, an empty queue "
+                         "is a stall; lockstep: the sim waits for the server (reproducible "
+                         "evaluation)", choices=RUN_MODES)
+    lockstep_timeout_s: float = _opt(10.0, "in lockstep, seconds to wait for actions before "
+                                     "counting a stall and asking again")
+    results_json: str = _opt("", "write per-episode results (success, steps, stalls) to this "
+                             "JSON file (empty: off)")
+    rerun: str = _opt("", "record camera frames and actions to this .rrd file (empty: off)")
+    telemetry_period_s: float = _telemetry()
+    zenoh: ZenohConfig = _zenoh()
+
+    def validate(self) -> None:
+        _check_common(self)
+        _check_size(self)
+        if not self.task.isidentifier():
+            raise ConfigError(f"task={self.task!r} is not a robosuite environment name")
+        _positive("control_freq", self.control_freq)
+        if self.episodes < 1:
+            raise ConfigError(f"episodes={self.episodes} must be at least 1")
+        if any(s < 0 for s in self.seeds):
+            raise ConfigError(f"seeds={list(self.seeds)} must be non-negative")
+        if self.horizon < 1:
+            raise ConfigError(f"horizon={self.horizon} must be at least 1")
+        if not 0.0 <= self.chunk_size_threshold <= 1.0:
+            raise ConfigError(f"chunk_size_threshold={self.chunk_size_threshold} is not in 0..1")
+        _choice("aggregation", self.aggregation, AGGREGATIONS)
+        _choice("run_mode", self.run_mode, RUN_MODES)
+        _positive("lockstep_timeout_s", self.lockstep_timeout_s)
+        if self.rerun and not self.rerun.endswith(".rrd"):
+            raise ConfigError(f"rerun={self.rerun!r} must name a .rrd file")
+
+    def episode_seeds(self) -> tuple[int, ...]:
+        return self.seeds or tuple(range(self.episodes))
