@@ -189,3 +189,30 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
         save_zoo(model, pathlib.Path(cfg.ship), manifest)
         log.info("shipped %s", cfg.ship)
     return result
+
+
+def ship_sparc_from_backbone(backbone: str, ship: str, seed: int = 0) -> str:
+    """A SPARC zoo model: a trained backbone plus a fixed-seed, not yet trained selector.
+
+    The selector starts with a positive output bias (keep everything), so until the
+    SPARC phases train it this model codes like its backbone; the manifest says so.
+    """
+    from codec.zoo import load
+
+    base = load(backbone)
+    cfg = SparcConfig(**{**base.model.cfg.to_dict(), "use_selector": True})
+    torch.manual_seed(seed)
+    model = SPARC(cfg)
+    model.backbone.load_state_dict(base.model.backbone.state_dict())
+    model.eval()
+    model.update()
+    manifest = {
+        "model_id": base.model_id.replace("hyperprior", "sparc", 1) + f"-sel-init{seed}",
+        "trained": True, "stage": "backbone + initial selector",
+        "selector_trained": False, "backbone": {"path": backbone, "model_id": base.model_id,
+                                                "weights_hash": base.weights_hash},
+        "how": {"command": "sparc train codec --stage sparc-init", "backbone": backbone,
+                "seed": seed},
+        "held_out_estimate": base.manifest.get("held_out_estimate"),
+    }
+    return save_zoo(model, pathlib.Path(ship), manifest)

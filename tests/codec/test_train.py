@@ -37,3 +37,16 @@ def test_backbone_training_resumes_and_ships(tmp_path):
     assert loaded.manifest["trained"] and loaded.manifest["weights_hash"] == loaded.weights_hash
     frame = HyperpriorEncoder(loaded).encode(synthetic_frame(64, 64))
     assert HyperpriorDecoder(loaded).decode(frame).shape == (64, 64, 3)
+
+
+def test_sparc_init_keeps_the_trained_backbone(tmp_path):
+    from codec.train import ship_sparc_from_backbone
+    from codec.zoo import initial_model, save
+
+    bb = initial_model("hyperprior")
+    save(bb.model, tmp_path / "bb.safetensors", {"model_id": "hyperprior-test", "trained": True})
+    ship_sparc_from_backbone(str(tmp_path / "bb.safetensors"), str(tmp_path / "sp.safetensors"))
+    sp = load(str(tmp_path / "sp.safetensors"))
+    assert sp.model.selector is not None and not sp.manifest["selector_trained"]
+    for k, v in bb.model.backbone.state_dict().items():
+        assert (sp.model.backbone.state_dict()[k] == v).all(), k
