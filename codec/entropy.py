@@ -29,9 +29,29 @@ class TablesNotBuilt(CodecError):
     """Entropy coding was asked for before ``update()`` built the coding tables."""
 
 
+class _LowerBound(torch.autograd.Function):
+    """max(x, bound) whose gradient flows where x >= bound, or where descent raises x.
+
+    A plain straight-through clamp lets the rate gradient push a clamped scale ever
+    lower (it was seen driving scales to -700 in training); a hard clamp would stop
+    a clamped value from ever coming back (Ballé et al.'s LowerBound).
+    """
+
+    @staticmethod
+    def forward(ctx, x, bound):
+        ctx.save_for_backward(x)
+        ctx.bound = bound
+        return torch.clamp(x, min=bound)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (x,) = ctx.saved_tensors
+        passes = (x >= ctx.bound) | (grad < 0)
+        return grad * passes.to(grad.dtype), None
+
+
 def _lower_bound(x: torch.Tensor, bound: float) -> torch.Tensor:
-    """max(x, bound) whose gradient still flows where it pushes x back above the bound."""
-    return x + (torch.clamp(x, min=bound) - x).detach()
+    return _LowerBound.apply(x, bound)
 
 
 def quantize_ste(x: torch.Tensor, offset: torch.Tensor | float = 0.0) -> torch.Tensor:

@@ -67,3 +67,14 @@ def test_partial_word_bitstream_is_refused():
     data = gc.compress(sym, idx)
     with pytest.raises(CorruptPayload):
         gc.decompress(data[:-1], idx)
+
+
+def test_lower_bound_gradient_only_pushes_clamped_values_up():
+    from codec.entropy import _lower_bound
+
+    x = torch.tensor([-1.0, -1.0, 2.0], requires_grad=True)
+    y = _lower_bound(x, 0.11)
+    assert torch.allclose(y, torch.tensor([0.11, 0.11, 2.0]))
+    # d(loss)/dy = [+1, -1, +1]: descent lowers x[0] (blocked), raises x[1] (passes).
+    (y * torch.tensor([1.0, -1.0, 1.0])).sum().backward()
+    assert x.grad.tolist() == [0.0, -1.0, 1.0]
