@@ -1,0 +1,329 @@
+"""Scripted experts: end-effector waypoints computed from live object poses.
+
+Each expert is a list of phases (move above, descend, close, lift, ...). A phase
+targets a gripper-site position recomputed every step from the sim, so a cube
+that slides is followed, and ends when the site is within tolerance (or after a
+fixed number of steps for the gripper phases). Per-episode noise from a seeded
+generator (hover heights, grasp offsets, speeds, action jitter) gives the demos
+their diversity; the same seed always replays the same episode.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_client.envs import SimEnv, SimError
+from sparc_stream.types import ACTION_DIM, Observation
+
+log = logging.getLogger(__name__)
+
+# OSC_POSE maps an action of 1 to these deltas per control step (default_panda.json).
+POS_SCALE = 0.05  # m
+ORI_SCALE = 0.5  # rad
+OPEN, CLOSED = -1.0, 1.0
+
+Target = Callable[[SimEnv], np.ndarray]
+
+
+@dataclass
+class Phase:
+    name: str
+    target: Target  # gripper-site position to reach, recomputed every step
+    grip: float  # OPEN or CLOSED
+    tol: float = 0.01  # m: the phase ends once the site is this close ...
+    steps: int = 0  # ... or, when > 0, after exactly this many steps (gripper phases)
+    speed: float = 1.0  # cap on the position action's norm
+    max_steps: int = 80  # give up on the phase (the episode then likely fails)
+    holding: str | None = None  # body that must stay in the hand, else the expert re-plans
+
+
+def down_rotation(yaw: float) -> np.ndarray:
+    """Gripper pointing straight down, its x axis at ``yaw`` about world z."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+
+
+def yaw_of(rot: np.ndarray) -> float:
+    return float(np.arctan2(rot[1, 0], rot[0, 0]))
+
+
+def rotvec(rot: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a rotation matrix (log map)."""
+    cos = np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle < 1e-6:
+        return np.zeros(3)
+    axis = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
+    if np.pi - angle < 1e-3:  # near pi the antisymmetric part vanishes; use the diagonal
+        axis = np.sqrt(np.maximum((np.diag(rot) + 1.0) / 2.0, 0.0))
+        return axis / np.linalg.norm(axis) * angle
+    return axis / (2.0 * np.sin(angle)) * angle
+
+
+def grasp_yaw(gripper_yaw: float, object_rot: np.ndarray, symmetry: float,
+              avoid: np.ndarray | None = None) -> float:
+    """The gripper yaw nearest to its current one that lines the fingers up with an
+    object symmetric under rotations by ``symmetry`` (pi/2 for a cube).
+
+    With ``avoid`` (a horizontal direction to a neighbouring object), the fingers,
+    which close along the gripper's x axis, are turned across that direction
+    instead, so that the outer finger does not land on the neighbour."""
+    delta = yaw_of(object_rot) - gripper_yaw
+    delta = (delta + symmetry / 2) % symmetry - symmetry / 2
+    yaw = gripper_yaw + delta
+    if avoid is None or symmetry > np.pi / 2 + 1e-6:
+        return yaw
+    side = np.arctan2(avoid[1], avoid[0])
+    other = yaw - np.sign(delta or 1.0) * np.pi / 2  # the 90-degree alternative, turning back
+    across = [abs(np.sin(y - side)) for y in (yaw, other)]
+    return yaw if across[0] >= across[1] - 0.2 else other
+
+
+class Expert:
+    """Runs a task's phases; ``act(env)`` returns the next 7-D action."""
+
+    def __init__(self, task: str, seed: int):
+        if task not in _PLANNERS:
+            raise SimError(f"no expert for task {task!r}; known: {sorted(_PLANNERS)}")
+        self.task = task
+        self.rng = np.random.default_rng(seed)
+        self.phases: list[Phase] = []
+        self.index = 0
+        self.phase_steps = 0
+        self.yaw = 0.0
+        self.gain = 1.0
+        self.jitter = 0.0
+        self.replans = 0
+
+    @property
+    def done(self) -> bool:
+        return self.index >= len(self.phases)
+
+    @property
+    def phase(self) -> str:
+        return self.phases[self.index].name if not self.done else "done"
+
+    def reset(self, env: SimEnv) -> None:
+        """Plan the episode that starts at the env's current (just reset) state."""
+        self.phases, self.yaw = _PLANNERS[self.task](env, self.rng)
+        self.index = 0
+        self.phase_steps = 0
+        self.replans = 0
+        self.gain = float(self.rng.uniform(0.8, 1.2))
+        self.jitter = float(self.rng.uniform(0.0, 0.06))
+
+    def act(self, env: SimEnv) -> np.ndarray:
+        if not self.phases:
+            self.reset(env)
+        pos, rot = env.eef_pose()
+        self._advance(env, pos)
+        if self.done:  # hold still with the last gripper command
+            action = np.zeros(ACTION_DIM)
+            action[6] = self.phases[-1].grip
+            return action
+        phase = self.phases[self.index]
+        if phase.holding and self._dropped(env, pos, phase.holding):
+            return self._replan(env, pos)
+        self.phase_steps += 1
+        move = (phase.target(env) - pos) / POS_SCALE * self.gain
+        norm = np.linalg.norm(move)
+        if norm > phase.speed:
+            move *= phase.speed / norm
+        move = move + self.rng.normal(0.0, self.jitter, 3)
+        turn = rotvec(down_rotation(self.yaw) @ rot.T) / ORI_SCALE
+        return np.concatenate([np.clip(move, -1, 1), np.clip(turn, -1, 1), [phase.grip]])
+
+    MAX_REPLANS = 3
+    DROP_DISTANCE = 0.05  # m between gripper site and a body it should be holding
+
+    def _dropped(self, env: SimEnv, pos: np.ndarray, body: str) -> bool:
+        return bool(np.linalg.norm(_body(env, body) - pos) > self.DROP_DISTANCE)
+
+    def _replan(self, env: SimEnv, pos: np.ndarray) -> np.ndarray:
+        """The object slipped or the grasp missed: plan the task again from here."""
+        if self.replans >= self.MAX_REPLANS:
+            self.index = len(self.phases)
+            return self.act(env)
+        log.debug("%s: lost the object in phase %s, re-planning", self.task, self.phase)
+        self.replans += 1
+        self.phases, self.yaw = _PLANNERS[self.task](env, self.rng)
+        self.index = 0
+        self.phase_steps = 0
+        return self.act(env)
+
+    def _advance(self, env: SimEnv, pos: np.ndarray) -> None:
+        while not self.done:
+            phase = self.phases[self.index]
+            if phase.steps > 0:
+                finished = self.phase_steps >= phase.steps
+            else:
+                near = np.linalg.norm(phase.target(env) - pos) < phase.tol
+                finished = near or self.phase_steps >= phase.max_steps
+                if not near and finished:
+                    log.debug("%s: phase %s timed out", self.task, phase.name)
+            if not finished:
+                return
+            self.index += 1
+            self.phase_steps = 0
+
+
+def _body(env: SimEnv, name: str) -> np.ndarray:
+    return env.body_pose(name)[0]
+
+
+def _pick(env: SimEnv, rng: np.random.Generator, body: str, symmetry: float | None,
+          grasp_dz: float, avoid: str | None = None) -> tuple[list[Phase], float]:
+    """Phases that bring the open gripper above ``body``, down around it, and closed."""
+    pos, rot = env.eef_pose()
+    yaw = yaw_of(rot)
+    if symmetry is not None:
+        toward = None if avoid is None else (_body(env, avoid) - _body(env, body))[:2]
+        yaw = grasp_yaw(yaw, env.body_pose(body)[1], symmetry, avoid=toward)
+    offset = np.array([*rng.normal(0.0, 0.003, 2), grasp_dz + rng.uniform(-0.006, 0.004)])
+    hover = np.array([0.0, 0.0, rng.uniform(0.06, 0.12)])
+    phases = []
+    if pos[2] < _body(env, body)[2] + hover[2] - 0.02:
+        # A re-plan after a miss starts low, beside the object: rise before moving over.
+        phases.append(Phase("rise", _from_here(np.zeros(3), z=_body(env, body)[2] + hover[2]),
+                            OPEN, tol=0.02))
+    return phases + [
+        Phase("approach", lambda e: _body(e, body) + offset + hover, OPEN, tol=0.02),
+        Phase("descend", lambda e: _body(e, body) + offset, OPEN, tol=0.008, speed=0.6,
+              max_steps=40),
+        Phase("grasp", lambda e: _body(e, body) + offset, CLOSED, steps=int(rng.integers(8, 12))),
+    ], yaw
+
+
+def _carry_to(body: str, goal: Target) -> Target:
+    """Site target that puts ``body`` (held) at ``goal``, whatever its offset in the hand."""
+    def target(env: SimEnv) -> np.ndarray:
+        site = env.eef_pose()[0]
+        return goal(env) + (site - _body(env, body))
+    return target
+
+
+def _from_here(delta: np.ndarray, z: float | None = None) -> Target:
+    """Site target fixed where the phase starts, moved by ``delta`` (or to height ``z``)."""
+    start: list[np.ndarray] = []
+
+    def target(env: SimEnv) -> np.ndarray:
+        if not start:
+            start.append(env.eef_pose()[0].copy())
+        goal = start[0] + delta
+        if z is not None:
+            goal[2] = z
+        return goal
+    return target
+
+
+def _table_z(env: SimEnv) -> float:
+    return float(env.env.model.mujoco_arena.table_offset[2])
+
+
+def plan_lift(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase], float]:
+    phases, yaw = _pick(env, rng, "cube_main", np.pi / 2, grasp_dz=0.0)
+    up = _from_here(np.zeros(3), z=_table_z(env) + rng.uniform(0.10, 0.16))
+    phases.append(Phase("lift", up, CLOSED, tol=0.015, speed=0.8, holding="cube_main"))
+    return phases, yaw
+
+
+def plan_stack(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase], float]:
+    phases, yaw = _pick(env, rng, "cubeA_main", np.pi / 2, grasp_dz=0.0, avoid="cubeB_main")
+    # cubeA (half size 2 cm) goes onto cubeB (half size 2.5 cm): centres 4.5 cm apart.
+    stacked = 0.045
+    hover = rng.uniform(0.03, 0.06)
+    drop = rng.uniform(0.004, 0.008)
+    jitter = np.array([*rng.normal(0.0, 0.002, 2), 0.0])
+
+    def above(h: float) -> Target:
+        return lambda e: _body(e, "cubeB_main") + jitter + np.array([0.0, 0.0, stacked + h])
+
+    up = _from_here(np.zeros(3), z=_table_z(env) + 0.05 + stacked + hover + 0.02)
+    phases += [
+        Phase("lift", up, CLOSED, tol=0.02, speed=0.8, holding="cubeA_main"),
+        Phase("over", _carry_to("cubeA_main", above(hover)), CLOSED, tol=0.008, speed=0.8,
+              holding="cubeA_main"),
+        Phase("lower", _carry_to("cubeA_main", above(drop)), CLOSED, tol=0.004, speed=0.3,
+              holding="cubeA_main"),
+        Phase("release", _from_here(np.zeros(3)), OPEN, steps=int(rng.integers(6, 10))),
+        Phase("retreat", _from_here(np.array([0.0, 0.0, 0.08])), OPEN, tol=0.02),
+    ]
+    return phases, yaw
+
+
+def plan_pickplacecan(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase], float]:
+    # A cylinder: any yaw grasps it, so the gripper keeps its own.
+    phases, yaw = _pick(env, rng, "Can_main", None, grasp_dz=0.01)
+    rest_z = _body(env, "Can_main")[2]  # can centre when it stands on a bin floor
+    # robosuite's target is the middle of the can's compartment in the far bin, at the
+    # edge of the Panda's reach (the arm tilts and crawls there); aim for the part of
+    # the compartment nearest the robot, clear of the dividers.
+    centre = np.array(env.env.target_bin_placements[env.env.object_id], dtype=float)
+    quarter = np.array(env.env.bin_size[:2], dtype=float) / 4.0
+    goal = centre.copy()
+    goal[:2] = centre[:2] - quarter * np.array([0.45, 0.45]) + rng.uniform(-0.015, 0.015, 2)
+    # The bin walls top out 0.1 m above the bins; carry the can's bottom clear of them.
+    carry_z = float(env.env.bin2_pos[2]) + 0.1 + rng.uniform(0.10, 0.15)
+    drop = rng.uniform(0.02, 0.04)
+
+    def over_goal(e: SimEnv) -> np.ndarray:
+        return np.array([goal[0], goal[1], carry_z])
+
+    def at_goal(e: SimEnv) -> np.ndarray:
+        return np.array([goal[0], goal[1], rest_z + drop])
+
+    phases += [
+        Phase("lift", _from_here(np.zeros(3), z=carry_z), CLOSED, tol=0.03, speed=0.8,
+              holding="Can_main"),
+        Phase("carry", _carry_to("Can_main", over_goal), CLOSED, tol=0.02, holding="Can_main"),
+        Phase("lower", _carry_to("Can_main", at_goal), CLOSED, tol=0.01, speed=0.5,
+              holding="Can_main"),
+        Phase("release", _from_here(np.zeros(3)), OPEN, steps=int(rng.integers(6, 10))),
+        Phase("retreat", _from_here(np.array([0.0, 0.0, 0.10])), OPEN, tol=0.02),
+    ]
+    return phases, yaw
+
+
+_PLANNERS: dict[str, Callable[[SimEnv, np.random.Generator], tuple[list[Phase], float]]] = {
+    "lift": plan_lift,
+    "stack": plan_stack,
+    "pickplacecan": plan_pickplacecan,
+}
+
+
+@dataclass
+class Episode:
+    seed: int
+    success: bool
+    steps: int
+    observations: list[Observation]  # one per action, taken before it (when recorded)
+    actions: list[np.ndarray]
+    rewards: list[float]
+    states: list[np.ndarray]  # MuJoCo states before each action (when recorded)
+
+
+def run_episode(env: SimEnv, expert: Expert, seed: int, record: bool = False,
+                with_images: bool = True, settle: int = 3) -> Episode:
+    """Reset to ``seed`` and let the expert act until success has held ``settle`` steps
+    or the horizon runs out. With ``record`` the episode keeps what a demo needs."""
+    env.reset(seed)
+    expert.reset(env)
+    ep = Episode(seed, False, 0, [], [], [], [])
+    held = 0
+    while ep.steps < env.horizon and held < settle:
+        if record:
+            ep.observations.append(env.observe(with_images=with_images))
+            ep.states.append(env.sim_state())
+        action = expert.act(env)
+        reward = env.step(action)
+        ep.steps += 1
+        if record:
+            ep.actions.append(action.astype(np.float32))
+            ep.rewards.append(reward)
+        held = held + 1 if env.success() else 0
+    ep.success = held >= settle
+    return ep
