@@ -1,0 +1,104 @@
+"""Demonstrations as policy training samples: (frame t, expert chunk t..t+chunk-1).
+
+All frames are held in memory, area-downscaled once to the policy's input size
+(what :func:`server.policy.modules.resize` would do inside the policy, so the
+model sees the same pixels in training and serving, up to uint8 rounding).
+At 64² that is ~36 KB per step for three cameras: 60 demos x 3 tasks fit in a
+few hundred MB.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from server.policy.base import PolicyInputError
+from server.policy.modules import resize
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ChunkData:
+    images: np.ndarray  # (N, K, 3, s, s) uint8
+    state: np.ndarray  # (N, state_dim) float32
+    actions: np.ndarray  # (N, action_dim) float32
+    episode: np.ndarray  # (N,) int64, index into `instructions`
+    episode_end: np.ndarray  # (N,) int64, exclusive end of the frame's episode
+    instructions: list[str]  # per episode
+    tasks: list[str]  # per episode
+
+    def __len__(self) -> int:
+        return len(self.state)
+
+    def summary(self) -> dict[str, Any]:
+        per_task: dict[str, dict[str, int]] = {}
+        for e, task in enumerate(self.tasks):
+            d = per_task.setdefault(task, {"episodes": 0, "steps": 0})
+            d["episodes"] += 1
+            d["steps"] += int((self.episode == e).sum())
+        return {"frames": len(self), "episodes": len(self.tasks), "per_task": per_task}
+
+
+def _downscale(frames: np.ndarray, size: int) -> np.ndarray:
+    """(T, H, W, 3) uint8 -> (T, 3, size, size) uint8, in slices to bound memory."""
+    out = []
+    for start in range(0, len(frames), 256):
+        x = torch.from_numpy(np.ascontiguousarray(frames[start:start + 256]))
+        x = resize(x.permute(0, 3, 1, 2).float() / 255.0, size)
+        out.append((x * 255.0).round().clamp(0, 255).to(torch.uint8).numpy())
+    return np.concatenate(out) if out else np.zeros((0, 3, size, size), np.uint8)
+
+
+def build_chunk_data(demos: Iterable[Any], cameras: Sequence[str], size: int) -> ChunkData:
+    """Stack demos (objects with task, instruction, images, state, actions) into one array set."""
+    images, states, actions, episode, ends = [], [], [], [], []
+    instructions, tasks = [], []
+    n = 0
+    for e, demo in enumerate(demos):
+        t = len(demo.actions)
+        missing = [c for c in cameras if c not in demo.images]
+        if missing:
+            raise PolicyInputError(f"demo {e} ({demo.task}) lacks cameras {missing}")
+        if t == 0 or len(demo.state) != t or any(len(demo.images[c]) != t for c in cameras):
+            raise PolicyInputError(f"demo {e} ({demo.task}): images, state and actions "
+                                   f"disagree on length or are empty")
+        images.append(np.stack([_downscale(demo.images[c], size) for c in cameras], axis=1))
+        states.append(np.asarray(demo.state, np.float32))
+        actions.append(np.asarray(demo.actions, np.float32))
+        episode.append(np.full(t, e, np.int64))
+        ends.append(np.full(t, n + t, np.int64))
+        instructions.append(demo.instruction)
+        tasks.append(demo.task)
+        n += t
+    if not tasks:
+        raise PolicyInputError("no demonstrations to train on")
+    return ChunkData(np.concatenate(images), np.concatenate(states), np.concatenate(actions),
+                     np.concatenate(episode), np.concatenate(ends), instructions, tasks)
+
+
+def normalization_stats(data: ChunkData) -> dict[str, np.ndarray]:
+    return {
+        "state_mean": data.state.mean(0), "state_std": data.state.std(0),
+        "action_mean": data.actions.mean(0), "action_std": data.actions.std(0),
+    }
+
+
+def make_batch(data: ChunkData, index: np.ndarray, chunk: int,
+               instruction_ids: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The ``action_loss`` batch for frames ``index``; chunks past an episode end are masked."""
+    steps = index[:, None] + np.arange(chunk)[None, :]
+    valid = steps < data.episode_end[index, None]
+    steps = np.minimum(steps, data.episode_end[index, None] - 1)
+    return {
+        "images": torch.from_numpy(data.images[index]).float() / 255.0,
+        "state": torch.from_numpy(data.state[index]),
+        "instruction_ids": instruction_ids[torch.from_numpy(data.episode[index])],
+        "actions": torch.from_numpy(data.actions[steps]),
+        "action_mask": torch.from_numpy(valid),
+    }

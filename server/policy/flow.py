@@ -1,0 +1,291 @@
+"""The default policy: a small multi-camera, language- and state-conditioned
+flow-matching action-chunk model (a pi0-shaped policy, sized for CPUs).
+
+Tokens: ``pool²`` per camera from a shared CNN (+ a learned camera embedding
+and patch position), one for the normalized robot state, up to
+``max_instruction_tokens`` word tokens, and ``chunk_size`` noisy-action tokens
+carrying the flow time. A pre-norm transformer mixes them; the action tokens'
+outputs are the velocity field. Flow matching (Lipman et al. 2023, with pi0's
+convention of interpolating noise -> actions):
+
+    x_t = t·x₁ + (1 - t)·x₀,  x₀ ~ N(0, I),  v* = x₁ - x₀,  L = ‖v_θ(x_t, t, o) - v*‖²
+
+Inference integrates dx/dt = v_θ from t = 0 to 1 with ``flow_steps`` Euler
+steps from seeded noise, so the same observation always gives the same chunk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from server.policy.base import Policy, PolicyInputError, check_observation, tensors_hash
+from server.policy.modules import (
+    CameraEncoder,
+    Normalizer,
+    TimeEmbedding,
+    random_shift,
+    resize,
+)
+from server.policy.tokenizer import PAD, UNK, WordTokenizer
+from sparc_stream.types import ACTION_DIM, CAMERAS, STATE_DIM, ActionChunk, Observation
+
+log = logging.getLogger(__name__)
+
+MODEL_ID = "sparc-flow-chunk/1"
+
+
+@dataclass
+class FlowPolicyConfig:
+    cameras: tuple[str, ...] = CAMERAS
+    image_size: int = 128  # camera frames the policy is trained on
+    input_size: int = 64  # frames are area-downscaled to this inside the policy
+    chunk_size: int = 16
+    state_dim: int = STATE_DIM
+    action_dim: int = ACTION_DIM
+    d_model: int = 192
+    n_layers: int = 4
+    n_heads: int = 6
+    ff_mult: int = 4
+    dropout: float = 0.0
+    cnn_channels: tuple[int, ...] = (16, 32, 64, 128)
+    cnn_strides: tuple[int, ...] = (2, 2, 2, 2)
+    pool: int = 2  # tokens per camera = pool²
+    vocab: tuple[str, ...] = (PAD, UNK)
+    max_instruction_tokens: int = 12
+    flow_steps: int = 10  # Euler steps at inference
+    time_beta: float = 1.5  # t = 1 - u^(1/β): more weight on the noisy end, as pi0 does
+    shift_pad: int = 4  # random-shift augmentation (pixels at input_size), training only
+    seed: int = 0  # seed of the inference noise
+
+    def validate(self) -> None:
+        if not self.cameras:
+            raise ValueError("a policy needs at least one camera")
+        for name in ("image_size", "input_size", "chunk_size", "d_model", "n_layers",
+                     "n_heads", "flow_steps", "pool", "max_instruction_tokens"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.d_model % self.n_heads or self.d_model % 2:
+            raise ValueError(f"d_model {self.d_model} must be even and divisible by "
+                             f"n_heads {self.n_heads}")
+        if self.time_beta <= 0:
+            raise ValueError(f"time_beta must be positive, got {self.time_beta}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v
+                for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> FlowPolicyConfig:
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(names))
+        if unknown:
+            raise ValueError(f"unknown policy config keys {unknown}")
+        values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        cfg = cls(**values)
+        cfg.validate()
+        return cfg
+
+
+def _trim_padding(ids: torch.Tensor) -> torch.Tensor:
+    """Drop trailing all-<pad> columns: padded keys are masked anyway, and every token
+    saved is a trunk position less at each of the flow steps."""
+    used = (ids != 0).any(dim=0).nonzero()
+    return ids[:, : int(used.max()) + 1 if len(used) else 1]
+
+
+class FlowPolicy(nn.Module, Policy):
+    def __init__(self, config: FlowPolicyConfig):
+        super().__init__()
+        config.validate()
+        self.config = config
+        d = config.d_model
+        self.tokenizer = WordTokenizer(config.vocab, config.max_instruction_tokens)
+        self.state_norm = Normalizer(config.state_dim)
+        self.action_norm = Normalizer(config.action_dim)
+
+        self.camera_encoder = CameraEncoder(config.cnn_channels, config.cnn_strides,
+                                            config.pool, d)
+        n_patch = self.camera_encoder.tokens
+        self.camera_emb = nn.Parameter(torch.randn(len(config.cameras), d) * 0.02)
+        self.patch_pos = nn.Parameter(torch.randn(n_patch, d) * 0.02)
+        self.state_proj = nn.Sequential(nn.Linear(config.state_dim, d), nn.GELU(), nn.Linear(d, d))
+        self.word_emb = nn.Embedding(len(config.vocab), d)
+        self.word_pos = nn.Parameter(torch.randn(config.max_instruction_tokens, d) * 0.02)
+
+        self.time_emb = TimeEmbedding(d)
+        self.action_proj = nn.Linear(config.action_dim, d)
+        self.action_mix = nn.Sequential(nn.Linear(2 * d, d), nn.GELU(), nn.Linear(d, d))
+        self.action_pos = nn.Parameter(torch.randn(config.chunk_size, d) * 0.02)
+
+        layer = nn.TransformerEncoderLayer(
+            d, config.n_heads, config.ff_mult * d, config.dropout,
+            activation="gelu", batch_first=True, norm_first=True,
+        )
+        self.trunk = nn.TransformerEncoder(layer, config.n_layers, enable_nested_tensor=False)
+        self.final_norm = nn.LayerNorm(d)
+        self.action_out = nn.Linear(d, config.action_dim)
+
+    # -- Policy properties -------------------------------------------------
+    @property
+    def model_id(self) -> str:
+        return MODEL_ID
+
+    @property
+    def weights_hash(self) -> str:
+        return tensors_hash(self.state_dict())
+
+    @property
+    def chunk_size(self) -> int:
+        return self.config.chunk_size
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return tuple(self.config.cameras)
+
+    @property
+    def image_size(self) -> int:
+        return self.config.image_size
+
+    @property
+    def device(self) -> torch.device:
+        return self.action_out.weight.device
+
+    def tokenize(self, instructions: list[str]) -> torch.Tensor:
+        return self.tokenizer(instructions).to(self.device)
+
+    def set_normalization(self, state_mean, state_std, action_mean, action_std) -> None:
+        self.state_norm.set_stats(torch.as_tensor(state_mean), torch.as_tensor(state_std))
+        self.action_norm.set_stats(torch.as_tensor(action_mean), torch.as_tensor(action_std))
+
+    # -- model ---------------------------------------------------------------
+    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, K, 3, H, W) in [0, 1] -> (B, K, 3, s, s) at the policy's input size."""
+        b, k = images.shape[:2]
+        x = resize(images.flatten(0, 1), self.config.input_size)
+        return x.view(b, k, *x.shape[1:])
+
+    def encode_observation(
+        self, images: torch.Tensor, state: torch.Tensor, instruction_ids: torch.Tensor,
+        augment: bool = False, generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Prefix tokens (B, N, d) and their padding mask (B, N), True = ignore."""
+        b, k = images.shape[:2]
+        x = self.preprocess(images).flatten(0, 1)
+        if augment:
+            x = random_shift(x, self.config.shift_pad, generator)
+        feats = self.camera_encoder(x).view(b, k, -1, self.config.d_model)
+        feats = feats + self.camera_emb[None, :, None, :] + self.patch_pos[None, None, :, :]
+        state_tok = self.state_proj(self.state_norm.normalize(state))[:, None, :]
+        instruction_ids = _trim_padding(instruction_ids)
+        words = self.word_emb(instruction_ids) + self.word_pos[None, : instruction_ids.shape[1]]
+        tokens = torch.cat([feats.flatten(1, 2), state_tok, words], dim=1)
+        pad = torch.cat([
+            torch.zeros(b, feats.shape[1] * feats.shape[2] + 1, dtype=torch.bool,
+                        device=tokens.device),
+            instruction_ids == 0,
+        ], dim=1)
+        return tokens, pad
+
+    def velocity(self, prefix: torch.Tensor, prefix_pad: torch.Tensor, x_t: torch.Tensor,
+                 t: torch.Tensor) -> torch.Tensor:
+        """v_θ(x_t, t, o): (B, chunk, action_dim) in normalized action units."""
+        b, c, _ = x_t.shape
+        temb = self.time_emb(t)[:, None, :].expand(b, c, -1)
+        a = self.action_mix(torch.cat([self.action_proj(x_t), temb], dim=-1)) + self.action_pos
+        h = self.trunk(
+            torch.cat([prefix, a], dim=1),
+            src_key_padding_mask=torch.cat(
+                [prefix_pad, torch.zeros(b, c, dtype=torch.bool, device=a.device)], dim=1),
+        )
+        return self.action_out(self.final_norm(h[:, -c:]))
+
+    def _unpack(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, ...]:
+        for key in ("images", "state", "actions"):
+            if key not in batch:
+                raise PolicyInputError(f"batch lacks {key!r}; has {sorted(batch)}")
+        images, state, actions = batch["images"], batch["state"], batch["actions"]
+        if "instruction_ids" in batch:
+            ids = batch["instruction_ids"]
+        elif "instruction" in batch:
+            ids = self.tokenize(list(batch["instruction"]))
+        else:
+            raise PolicyInputError("batch needs 'instruction_ids' or 'instruction'")
+        k, c, a = len(self.config.cameras), self.config.chunk_size, self.config.action_dim
+        b = images.shape[0] if images.ndim == 5 else -1
+        if images.ndim != 5 or images.shape[1] != k or images.shape[2] != 3:
+            raise PolicyInputError(f"images must be (B, {k}, 3, H, W), got {tuple(images.shape)}")
+        if tuple(state.shape) != (b, self.config.state_dim):
+            raise PolicyInputError(f"state must be ({b}, {self.config.state_dim}), "
+                                   f"got {tuple(state.shape)}")
+        if tuple(actions.shape) != (b, c, a):
+            raise PolicyInputError(f"actions must be ({b}, {c}, {a}), got {tuple(actions.shape)}")
+        if ids.ndim != 2 or ids.shape[0] != b:
+            raise PolicyInputError(f"instruction_ids must be ({b}, L), got {tuple(ids.shape)}")
+        mask = batch.get("action_mask")
+        if mask is not None and tuple(mask.shape) != (b, c):
+            raise PolicyInputError(f"action_mask must be ({b}, {c}), got {tuple(mask.shape)}")
+        return images, state, ids, actions, mask
+
+    def sample_time(self, n: int, generator: torch.Generator | None) -> torch.Tensor:
+        u = torch.rand(n, generator=generator)
+        return ((1.0 - u.pow(1.0 / self.config.time_beta)) * 0.999).to(self.device)
+
+    def action_loss(self, batch: Mapping[str, Any],
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+        """Flow-matching loss of the expert chunk. Random-shift augmentation runs only in
+        ``train()`` mode: a codec trained through a frozen policy should call ``eval()``."""
+        images, state, ids, actions, mask = self._unpack(batch)
+        prefix, pad = self.encode_observation(images, state, ids, augment=self.training,
+                                              generator=generator)
+        x1 = self.action_norm.normalize(actions)
+        x0 = torch.randn(x1.shape, generator=generator).to(x1)
+        t = self.sample_time(x1.shape[0], generator)
+        x_t = t[:, None, None] * x1 + (1.0 - t[:, None, None]) * x0
+        err = (self.velocity(prefix, pad, x_t, t) - (x1 - x0)).pow(2).mean(dim=-1)
+        if mask is None:
+            return err.mean()
+        m = mask.to(err.dtype)
+        return (err * m).sum() / m.sum().clamp_min(1.0)
+
+    @torch.no_grad()
+    def sample(self, images: torch.Tensor, state: torch.Tensor, instruction_ids: torch.Tensor,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """Euler-integrate the flow from noise: raw actions (B, chunk, action_dim) in [-1, 1]."""
+        prefix, pad = self.encode_observation(images, state, instruction_ids)
+        b, c, a = images.shape[0], self.config.chunk_size, self.config.action_dim
+        x = torch.randn((b, c, a), generator=generator).to(prefix)
+        dt = 1.0 / self.config.flow_steps
+        for i in range(self.config.flow_steps):
+            t = torch.full((b,), i * dt, device=prefix.device)
+            x = x + dt * self.velocity(prefix, pad, x, t)
+        return self.action_norm.denormalize(x).clamp(-1.0, 1.0)
+
+    def infer(self, observation: Observation) -> ActionChunk:
+        t0 = time.perf_counter()
+        check_observation(observation, self.cameras, self.config.state_dim)
+        frames = np.stack([observation.images[c] for c in self.cameras])  # (K, H, W, 3)
+        images = torch.from_numpy(frames).to(self.device).permute(0, 3, 1, 2)[None].float() / 255
+        state = torch.as_tensor(np.asarray(observation.state, dtype=np.float32),
+                                device=self.device)[None]
+        ids = self.tokenize([observation.instruction])
+        generator = torch.Generator().manual_seed(self.config.seed)
+        was_training = self.training
+        self.eval()
+        try:
+            actions = self.sample(images, state, ids, generator)[0]
+        finally:
+            self.train(was_training)
+        return ActionChunk(
+            actions=actions.cpu().numpy().astype(np.float32),
+            obs_seq=observation.seq,
+            timings={"infer_ms": (time.perf_counter() - t0) * 1e3},
+        )

@@ -1,0 +1,269 @@
+"""`sparc eval`: closed-loop task success of a policy, lockstep (no network).
+
+    sparc eval --policy server/zoo/default_policy.safetensors --task all --episodes 50 \\
+        --seed 42 --json runs/eval.json [--codec jpeg --codec-option quality=50]
+
+Episode i of every task starts from seed ``seed + i`` (training demos use seeds
+>= 1000, so the default 42.. are held out). Each round: observe (render the
+cameras) -> optionally pass every frame through a codec stream per camera ->
+infer a chunk -> execute its first ``--execute`` actions (receding horizon),
+stopping at the first successful step or at the task's horizon. Success rates
+come with Wilson 95 % intervals; with a codec the mean bpp of the frames the
+policy saw is reported beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import logging
+import math
+import pathlib
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import yaml
+from tqdm import tqdm
+
+from sparc_stream.types import Observation
+
+log = logging.getLogger(__name__)
+
+DEFAULT_POLICY = "server/zoo/default_policy.safetensors"
+
+
+class EvalError(ValueError):
+    """An evaluation option is wrong (unknown task, bad codec option...)."""
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95 % for the default z)."""
+    if n <= 0:
+        return 0.0, 1.0
+    if not 0 <= successes <= n:
+        raise EvalError(f"successes {successes} out of range for n={n}")
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def parse_codec_options(items: list[str]) -> dict[str, Any]:
+    """``["quality=50", "crf=38"]`` -> ``{"quality": 50, "crf": 38}`` (YAML scalars)."""
+    options: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise EvalError(f"--codec-option expects key=value, got {item!r}")
+        options[key.replace("-", "_")] = yaml.safe_load(value)
+    return options
+
+
+def _accepted(factory, options: dict[str, Any], camera: str) -> dict[str, Any]:
+    """The options a constructor takes, plus ``camera`` for per-camera (learned) codecs.
+
+    Encoders and decoders take different options (a JPEG decoder has no quality);
+    an option that neither side takes is an error rather than silently ignored.
+    """
+    params = inspect.signature(factory).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return {**options}
+    kept = {k: v for k, v in options.items() if k in params}
+    if "camera" in params and "camera" not in options:
+        kept["camera"] = camera
+    return kept
+
+
+class CodecStreams:
+    """One encoder/decoder pair per camera, as the edge and server hold them."""
+
+    def __init__(self, name: str, options: dict[str, Any], cameras: tuple[str, ...]):
+        from codec.registry import _classes, make_decoder, make_encoder
+
+        enc_cls, dec_cls = _classes(name)
+        known = set(inspect.signature(enc_cls).parameters) | set(
+            inspect.signature(dec_cls).parameters)
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise EvalError(f"codec {name!r} takes no option(s) {unknown}; "
+                            f"it takes {sorted(known - {'camera'})}")
+        self.name, self.options = name, options
+        self.encoders = {c: make_encoder(name, **_accepted(enc_cls, options, c)) for c in cameras}
+        self.decoders = {c: make_decoder(name, **_accepted(dec_cls, options, c)) for c in cameras}
+        self.bits: list[float] = []  # bpp of each frame, all cameras
+
+    def reset(self) -> None:
+        """A new episode is a new stream: the first frame decodes on its own."""
+        for enc in self.encoders.values():
+            enc.request_refresh()
+        for dec in self.decoders.values():
+            dec.reset()
+
+    def roundtrip(self, observation: Observation) -> Observation:
+        images = {}
+        for cam, image in observation.images.items():
+            frame = self.encoders[cam].encode(image, observation.state)
+            images[cam] = self.decoders[cam].decode(frame, observation.state)
+            h, w = image.shape[:2]
+            self.bits.append(8.0 * len(frame.payload) / (h * w))
+        return Observation(images=images, state=observation.state,
+                           instruction=observation.instruction, seq=observation.seq,
+                           task=observation.task)
+
+
+@dataclass
+class Episode:
+    seed: int
+    success: bool
+    steps: int
+    inferences: int
+    infer_ms: float  # mean per inference
+
+
+def run_episode(env, policy, seed: int, execute: int, max_steps: int,
+                streams: CodecStreams | None = None) -> Episode:
+    """Observe -> infer -> execute ``execute`` actions, until success or ``max_steps``."""
+    env.reset(seed)
+    if streams is not None:
+        streams.reset()
+    steps, infer_ms = 0, []
+    while steps < max_steps:
+        obs = env.observe(with_images=True)
+        if streams is not None:
+            obs = streams.roundtrip(obs)
+        chunk = policy.infer(obs)
+        infer_ms.append(chunk.timings.get("infer_ms", 0.0))
+        for action in chunk.actions[:execute]:
+            env.step(action)
+            steps += 1
+            if env.success():
+                return Episode(seed, True, steps, len(infer_ms), float(np.mean(infer_ms)))
+            if steps >= max_steps:
+                break
+    return Episode(seed, False, steps, len(infer_ms), float(np.mean(infer_ms)))
+
+
+def evaluate_task(task: str, policy, cfg: argparse.Namespace,
+                  streams: CodecStreams | None) -> dict[str, Any]:
+    from sim_client.envs import make_env
+
+    env = make_env(task, image_size=policy.image_size, seed=cfg.seed)
+    t0 = time.perf_counter()
+    episodes: list[Episode] = []
+    if streams is not None:
+        streams.bits = []
+    try:
+        max_steps = cfg.max_steps or env.horizon
+        bar = tqdm(range(cfg.episodes), desc=f"eval {task}", unit="ep", file=sys.stderr)
+        for i in bar:
+            ep = run_episode(env, policy, cfg.seed + i, cfg.execute, max_steps, streams)
+            episodes.append(ep)
+            bar.set_postfix(success=f"{sum(e.success for e in episodes)}/{len(episodes)}")
+    finally:
+        env.close()
+    k, n = sum(e.success for e in episodes), len(episodes)
+    lo, hi = wilson_interval(k, n)
+    result = {
+        "successes": k, "episodes": n, "success_rate": k / n if n else 0.0,
+        "wilson95": [lo, hi], "seeds": [cfg.seed, cfg.seed + n - 1],
+        "max_steps": max_steps,
+        "mean_steps_success": float(np.mean([e.steps for e in episodes if e.success]))
+        if k else None,
+        "infer_ms_mean": float(np.mean([e.infer_ms for e in episodes])) if n else None,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "per_episode": [asdict(e) for e in episodes],
+    }
+    if streams is not None:
+        result["mean_bpp"] = float(np.mean(streams.bits)) if streams.bits else None
+        result["frames_coded"] = len(streams.bits)
+    return result
+
+
+def format_table(results: dict[str, dict[str, Any]], with_bpp: bool) -> str:
+    head = f"{'task':<14}{'success':>9}{'rate':>8}{'95% CI':>17}"
+    head += f"{'bpp':>9}" if with_bpp else ""
+    lines = [head, "-" * len(head)]
+    for task, r in results.items():
+        lo, hi = r["wilson95"]
+        line = (f"{task:<14}{r['successes']:>4}/{r['episodes']:<4}{100 * r['success_rate']:>7.1f}%"
+                f"   [{100 * lo:5.1f}, {100 * hi:5.1f}]")
+        if with_bpp:
+            line += f"{r['mean_bpp']:>9.4f}" if r.get("mean_bpp") is not None else f"{'-':>9}"
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--policy", default=DEFAULT_POLICY,
+                        help="policy checkpoint (.safetensors with its .json) or run directory")
+    parser.add_argument("--task", default="all",
+                        help="lift, stack, pickplacecan, a comma list, or all")
+    parser.add_argument("--episodes", type=int, default=50, help="episodes per task")
+    parser.add_argument("--seed", type=int, default=42, help="episode i uses seed SEED + i")
+    parser.add_argument("--execute", type=int, default=8,
+                        help="actions executed from each chunk before re-planning")
+    parser.add_argument("--max-steps", type=int, default=0,
+                        help="cap on control steps per episode (0: the task's horizon)")
+    parser.add_argument("--codec", default=None, help="pass every frame through this codec")
+    parser.add_argument("--codec-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="codec constructor option, repeatable (e.g. quality=50)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads for inference")
+    parser.add_argument("--json", type=pathlib.Path, default=None, help="write results here")
+
+
+def _tasks(spec: str) -> list[str]:
+    from sim_client.envs import TASKS
+
+    tasks = list(TASKS) if spec == "all" else [t.strip() for t in spec.split(",") if t.strip()]
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown or not tasks:
+        raise EvalError(f"unknown task(s) {unknown or spec!r}; known: {sorted(TASKS)} or all")
+    return tasks
+
+
+def evaluate(args: argparse.Namespace) -> dict[str, Any]:
+    import torch
+
+    from server.policy import load_policy
+
+    if args.episodes < 1 or args.execute < 1:
+        raise EvalError("--episodes and --execute must be positive")
+    tasks = _tasks(args.task)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    policy = load_policy(args.policy)
+    if args.execute > policy.chunk_size:
+        raise EvalError(f"--execute {args.execute} exceeds the chunk size {policy.chunk_size}")
+    options = parse_codec_options(args.codec_option)
+    streams = CodecStreams(args.codec, options, policy.cameras) if args.codec else None
+    t0 = time.perf_counter()
+    results = {task: evaluate_task(task, policy, args, streams) for task in tasks}
+    return {
+        "policy": str(args.policy), "model_id": policy.model_id,
+        "weights_hash": policy.weights_hash,
+        "codec": {"name": args.codec, "options": options} if args.codec else None,
+        "seed": args.seed, "episodes_per_task": args.episodes, "execute": args.execute,
+        "image_size": policy.image_size, "lockstep": True,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "argv": [pathlib.Path(sys.argv[0]).name, *sys.argv[1:]],
+        "tasks": results,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    report = evaluate(args)
+    print(format_table(report["tasks"], with_bpp=report["codec"] is not None))
+    print(f"policy {report['policy']} ({report['weights_hash'][:12]}), "
+          f"{report['episodes_per_task']} episodes/task from seed {report['seed']}, "
+          f"{report['wall_s']:.0f} s")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+        log.info("wrote %s", args.json)
+    return 0
+

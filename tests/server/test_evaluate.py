@@ -1,0 +1,86 @@
+"""`sparc eval`: its statistics, and one short closed-loop episode in MuJoCo (marked `sim`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+import torch
+from policy_fixtures import tiny_config
+
+from server.policy.checkpoint import save_policy
+from server.policy.flow import FlowPolicy
+from sim_client.evaluate import (
+    EvalError,
+    add_arguments,
+    format_table,
+    parse_codec_options,
+    wilson_interval,
+)
+
+
+@pytest.mark.parametrize("k, n, lo, hi", [
+    (5, 10, 0.2366, 0.7634),  # textbook values of the Wilson score interval
+    (0, 10, 0.0, 0.2775),
+    (10, 10, 0.7225, 1.0),
+    (45, 50, 0.7864, 0.9565),
+])
+def test_wilson_interval(k, n, lo, hi):
+    got = wilson_interval(k, n)
+    assert got == pytest.approx((lo, hi), abs=5e-4)
+
+
+def test_wilson_interval_refuses_impossible_counts():
+    with pytest.raises(EvalError):
+        wilson_interval(11, 10)
+
+
+def test_codec_options_parse_as_yaml_scalars():
+    assert parse_codec_options(["quality=50", "preset=ultrafast", "lossless=true",
+                                "scale=0.5"]) == {
+        "quality": 50, "preset": "ultrafast", "lossless": True, "scale": 0.5}
+    with pytest.raises(EvalError, match="key=value"):
+        parse_codec_options(["quality"])
+
+
+def test_table_shows_rates_and_intervals():
+    lo, hi = wilson_interval(9, 10)
+    table = format_table({"lift": {"successes": 9, "episodes": 10, "success_rate": 0.9,
+                                   "wilson95": [lo, hi], "mean_bpp": 0.25}}, with_bpp=True)
+    assert "9/10" in table and "90.0%" in table and f"{100 * lo:.1f}" in table
+    assert "0.2500" in table
+
+
+@pytest.mark.sim
+def test_one_short_episode_through_a_codec(tmp_path):
+    torch.manual_seed(0)
+    policy = FlowPolicy(tiny_config(image_size=128, input_size=32))
+    path = save_policy(policy, tmp_path / "p.safetensors")
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    out = tmp_path / "eval.json"
+    args = parser.parse_args(["--policy", str(path), "--task", "lift", "--episodes", "1",
+                              "--max-steps", "8", "--execute", "8", "--codec", "jpeg",
+                              "--codec-option", "quality=50", "--json", str(out)])
+    from sim_client.evaluate import run
+
+    assert run(args) == 0
+    report = json.loads(out.read_text())
+    lift = report["tasks"]["lift"]
+    assert lift["episodes"] == 1 and lift["seeds"] == [42, 42]
+    episode = lift["per_episode"][0]
+    assert episode["inferences"] == 1 and 1 <= episode["steps"] <= 8
+    # One observation, three cameras, each a real JPEG of a 128x128 frame.
+    assert lift["frames_coded"] == 3
+    assert 0.0 < lift["mean_bpp"] < 24.0
+    assert report["weights_hash"] == policy.weights_hash
+
+
+def test_codec_options_nobody_takes_are_refused():
+    from sim_client.evaluate import CodecStreams
+
+    with pytest.raises(EvalError, match="qualty"):
+        CodecStreams("jpeg", {"qualty": 50}, ("agentview",))
+    streams = CodecStreams("jpeg", {"quality": 50}, ("agentview", "sideview"))
+    assert set(streams.encoders) == {"agentview", "sideview"}

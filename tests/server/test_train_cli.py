@@ -1,0 +1,90 @@
+"""`sparc train policy` end to end on a small robomimic-layout file (no simulator)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from policy_fixtures import IMAGE, observation, synthetic_demos
+
+from server.policy import load_policy
+from server.policy.checkpoint import checkpoints
+from sparc_stream.cli import main
+
+pytest.importorskip("h5py")
+
+
+@pytest.fixture
+def demo_file(tmp_path):
+    from sparc_stream.dataset import DemoWriter
+
+    path = tmp_path / "demos.hdf5"
+    with DemoWriter(path, env_args={"env_name": "Lift"}, compression=None) as w:
+        for i, d in enumerate(synthetic_demos(n_per_task=1, length=12)):
+            w.add(d.task, d.instruction, d.images, d.state, d.actions, seed=1000 + i)
+    return path
+
+
+TINY = ["--d-model", "32", "--n-layers", "1", "--n-heads", "4", "--input-size", "16",
+        "--cnn-channels", "8", "16", "--cnn-strides", "2", "2", "--batch", "4",
+        "--warmup", "1", "--checkpoint-minutes", "0", "--threads", "1"]
+
+
+def test_train_then_resume_from_the_command_line(demo_file, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train", "policy", "--data", str(demo_file), "--out", str(out), *TINY]
+    assert main([*args, "--steps", "4", "--checkpoint-every", "2"]) == 0
+    assert [s for s, _ in checkpoints(out)] == [2, 4]
+    assert main([*args, "--steps", "6", "--checkpoint-every", "2", "--resume"]) == 0
+    assert [s for s, _ in checkpoints(out)][-1] == 6
+    record = json.loads((out / "ckpt_0000006.json").read_text())
+    assert record["data"]["files"] == [str(demo_file)]
+    assert record["data"]["summary"]["episodes"] == 2
+    assert record["data"]["seeds"] == {"lift": [1000, 1000, 1], "stack": [1001, 1001, 1]}
+    assert record["train"]["args"]["steps"] == 6
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    assert log and all(row["loss"] > 0 for row in log)
+    policy = load_policy(out)
+    assert policy.image_size == IMAGE and policy.config.d_model == 32
+    assert policy.infer(observation()).actions.shape == (16, 7)
+
+
+def test_missing_data_files_are_named(tmp_path):
+    from server.policy.base import PolicyInputError
+
+    with pytest.raises(PolicyInputError, match="nothing_here"):
+        main(["train", "policy", "--data", str(tmp_path / "nothing_here.hdf5"),
+              "--out", str(tmp_path / "run"), "--steps", "1"])
+
+
+def _report(weights_hash: str) -> dict:
+    lift = {"successes": 9, "episodes": 10, "success_rate": 0.9, "wilson95": [0.6, 0.98],
+            "seeds": [42, 51], "max_steps": 150, "mean_steps_success": 40.0, "wall_s": 1.0}
+    return {"weights_hash": weights_hash, "codec": None, "seed": 42, "episodes_per_task": 10,
+            "execute": 8, "lockstep": True, "argv": ["sparc", "eval"], "wall_s": 1.0,
+            "tasks": {"lift": lift}}
+
+
+def test_export_ships_weights_with_their_own_eval_only(demo_file, tmp_path):
+    out = tmp_path / "run"
+    assert main(["train", "policy", "--data", str(demo_file), "--out", str(out), *TINY,
+                 "--steps", "2"]) == 0
+    trained = load_policy(out)
+    good, bad = tmp_path / "good.json", tmp_path / "bad.json"
+    good.write_text(json.dumps(_report(trained.weights_hash)))
+    bad.write_text(json.dumps(_report("0" * 64)))
+    zoo = tmp_path / "zoo" / "default_policy"
+    from server.policy.base import CheckpointError
+
+    with pytest.raises(CheckpointError, match="measured on weights"):
+        main(["export", "policy", "--checkpoint", str(out), "--eval", str(bad),
+              "--out", str(zoo)])
+    assert main(["export", "policy", "--checkpoint", str(out), "--eval", str(good),
+                 "--out", str(zoo), "--note", "tiny test run"]) == 0
+    shipped = load_policy(zoo.with_suffix(".safetensors"))
+    assert shipped.weights_hash == trained.weights_hash
+    manifest = json.loads(zoo.with_suffix(".json").read_text())
+    assert manifest["evaluation"][0]["tasks"]["lift"]["successes"] == 9
+    assert manifest["training"]["step"] == 2
+    assert manifest["data"]["files"] == [str(demo_file)]
+    assert manifest["notes"] == ["tiny test run"]
