@@ -14,6 +14,7 @@ import hashlib
 import json
 import logging
 import pathlib
+import threading
 from dataclasses import dataclass, fields
 
 import torch
@@ -30,6 +31,7 @@ INITIAL = {
     "hyperprior": SparcConfig(use_selector=False),
 }
 INIT_SEED = 0
+_INIT_LOCK = threading.Lock()
 
 
 class ModelNotFound(CodecError):
@@ -71,7 +73,8 @@ def _finish(model: SPARC, manifest: dict) -> LoadedModel:
 
 def initial_model(name: str) -> LoadedModel:
     cfg = INITIAL[name]
-    with torch.random.fork_rng():
+    # Seeding is global: serialize, or two threads building it at once differ.
+    with _INIT_LOCK, torch.random.fork_rng():
         torch.manual_seed(INIT_SEED)
         model = SPARC(cfg)
     manifest = {"model_id": f"{name}-N{cfg.N}M{cfg.M}-init{INIT_SEED}", "config": cfg.to_dict(),

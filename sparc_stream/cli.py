@@ -22,10 +22,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("sim_client.record", "record scripted-expert demonstrations to robomimic HDF5"),
     "experts": ("sim_client.expert_eval", "measure scripted-expert success rates"),
     "eval": ("sim_client.evaluate", "closed-loop policy success per task (lockstep)"),
+    "export policy": ("server.policy.export", "ship a trained policy and its eval to the zoo"),
     "edge": ("edge.daemon", "edge daemon: encode camera frames and publish them on Zenoh"),
     "server": ("server.daemon", "server daemon: decode frames, run the policy, publish actions"),
     "sim": ("sim_client.daemon", "robosuite sim client with an async action queue"),
     "demo": ("sparc_stream.demo", "local demo: sim + edge + server on loopback"),
+    "router": ("sparc_stream.router", "a Zenoh router (where no zenohd binary is installed)"),
 }
 
 

@@ -26,6 +26,7 @@ from sparc_stream.types import CAMERAS
 AGGREGATIONS = ("weighted_average", "latest_only", "average", "conservative")
 RUN_MODES = ("realtime", "lockstep")
 SOURCES = ("zenoh", "opencv")
+STATE_SOURCES = ("zenoh", "none")
 MAX_SIDE = 4096
 
 
@@ -103,14 +104,28 @@ class EdgeConfig:
                        "memory on one host) or opencv (VideoCapture devices)", choices=SOURCES)
     opencv_sources: tuple[str, ...] = _opt((), "with --source opencv, one per camera: a device "
                                            "index (0), a video file or a stream URL")
+    opencv_loop: bool = _opt(True, "with --source opencv, replay a video file from its start "
+                             "when it ends")
+    state_source: str = _opt("zenoh", "where observations (robot state, instruction) come from: "
+                             "zenoh (Obs messages on sparc/<robot>/obs) or none (with --source "
+                             "opencv only: the edge publishes its own Obs with a zero state at "
+                             "--capture-fps)", choices=STATE_SOURCES)
+    capture_fps: float = _opt(10.0, "with --state-source none, observations per second the edge "
+                              "captures and publishes")
+    task: str = _opt("", "with --state-source none, the task named in the edge's own Obs")
+    instruction: str = _opt("", "with --state-source none, the language instruction of the "
+                            "edge's own Obs")
+    max_pending_s: float = _opt(2.0, "drop a raw frame or an observation that finds no partner "
+                                "(same seq) within this many seconds")
     image_height: int = _size("height")
     image_width: int = _size("width")
     codec: str = _opt("hyperprior", "codec of every camera stream (a name from codec.registry: "
                       "hyperprior, sparc, jpeg, webp, h264, ...)")
     codec_options: dict[str, Any] = _opt({}, "codec options as KEY=VALUE, e.g. quality=80 crf=38")
     codec_weights: str = _opt("", "weights file of a learned codec (empty: the shipped model)")
-    device: str = _opt("cpu", "torch device of the learned codec (cpu, cuda, cuda:1)")
-    threads: int = _opt(1, "torch CPU threads")
+    # No device option: a learned codec's hyper-synthesis and mask run on the CPU on both
+    # ends, so their entropy parameters match bit for bit (DESIGN.md, determinism).
+    threads: int = _opt(1, "torch CPU threads of a learned codec")
     telemetry_period_s: float = _telemetry()
     zenoh: ZenohConfig = _zenoh()
 
@@ -119,9 +134,15 @@ class EdgeConfig:
         _check_size(self)
         _check_codec(self)
         _choice("source", self.source, SOURCES)
+        _choice("state_source", self.state_source, STATE_SOURCES)
         if self.source == "opencv" and len(self.opencv_sources) != len(self.cameras):
             raise ConfigError(f"source=opencv needs one opencv_sources entry per camera: "
                               f"{len(self.opencv_sources)} for cameras {list(self.cameras)}")
+        if self.source == "zenoh" and self.state_source != "zenoh":
+            raise ConfigError(f"state_source={self.state_source!r} needs source=opencv: raw "
+                              "frames from zenoh come with the robot's own Obs")
+        _positive("capture_fps", self.capture_fps)
+        _positive("max_pending_s", self.max_pending_s)
 
 
 @dataclass
@@ -136,11 +157,18 @@ class ServerConfig:
                        "policy) or another registered policy name")
     policy_path: str = _opt("", "policy checkpoint (safetensors + manifest); empty: shipped")
     policy_options: dict[str, Any] = _opt({}, "policy options as KEY=VALUE")
-    device: str = _opt("cpu", "torch device of the decoder and the policy (cpu, cuda, cuda:1)")
+    device: str = _opt("cpu", "torch device of the policy (cpu, cuda, cuda:1); learned decoders "
+                       "stay on the CPU, as the edge's encoders do, for bit-exact entropy "
+                       "parameters")
     threads: int = _opt(1, "torch CPU threads")
     server_id: str = _opt("", "id sent with every action chunk (empty: <hostname>-<pid>)")
     max_obs_age_s: float = _opt(2.0, "drop an observation whose frames have not all arrived "
                                 "within this many seconds")
+    refresh_interval_s: float = _opt(0.25, "while a camera stream is broken (gap, desync, "
+                                     "corrupt frame), ask the edge for a refresh at most this "
+                                     "often")
+    mismatch_log_every: int = _opt(100, "log one in this many refused frames of another codec, "
+                                   "model or weights (all are counted)")
     rerun: str = _opt("", "record decoded frames, masks, bit allocation and latency to this "
                       ".rrd file (empty: off)")
     telemetry_period_s: float = _telemetry()
@@ -150,6 +178,9 @@ class ServerConfig:
         _check_common(self)
         _check_codec(self)
         _positive("max_obs_age_s", self.max_obs_age_s)
+        _positive("refresh_interval_s", self.refresh_interval_s)
+        if self.mismatch_log_every < 1:
+            raise ConfigError(f"mismatch_log_every={self.mismatch_log_every} must be at least 1")
         if self.rerun and not self.rerun.endswith(".rrd"):
             raise ConfigError(f"rerun={self.rerun!r} must name a .rrd file")
 
@@ -160,28 +191,39 @@ class ServerConfig:
 @dataclass
 class SimConfig:
     robot: str = _robot()
-    task: str = _opt("Lift", "robosuite task (environment name)")
+    task: str = _opt("lift", "task of sim_client.envs.TASKS (lift, stack, pickplacecan)")
     instruction: str = _opt("", "language instruction sent with every observation "
                             "(empty: the task's default)")
     cameras: tuple[str, ...] = _cameras()
     image_height: int = _size("height")
     image_width: int = _size("width")
-    control_freq: float = _opt(20.0, "control steps per second (robosuite control_freq)")
+    control_freq: float = _opt(20.0, "real-time mode: control steps per second of wall clock "
+                               "(the env's own controller runs at 20 Hz)")
     episodes: int = _opt(3, "episodes to run (ignored when --seeds is given)")
     seeds: tuple[int, ...] = _opt((), "one episode per seed (empty: seeds 0..episodes-1)")
-    horizon: int = _opt(200, "control steps before an episode counts as failed")
+    horizon: int = _opt(0, "control steps before an episode counts as failed (0: the task's "
+                        "horizon, as `sparc eval` uses)")
     chunk_size_threshold: float = _opt(0.5, "ask for the next chunk when the action queue "
-                                       "falls to this fraction of a chunk (0..1)")
+                                       "falls to this fraction of a chunk (0..1); lockstep "
+                                       "executes chunk * (1 - threshold) actions per chunk")
     aggregation: str = _opt("weighted_average", "how overlapping chunks merge: "
                             + ", ".join(AGGREGATIONS), choices=AGGREGATIONS)
     run_mode: str = _opt("realtime", "realtime: wall clock at the control rate, an empty queue "
                          "is a stall; lockstep: the sim waits for the server (reproducible "
                          "evaluation)", choices=RUN_MODES)
     lockstep_timeout_s: float = _opt(10.0, "in lockstep, seconds to wait for actions before "
-                                     "counting a stall and asking again")
-    results_json: str = _opt("", "write per-episode results (success, steps, stalls) to this "
-                             "JSON file (empty: off)")
-    rerun: str = _opt("", "record camera frames and actions to this .rrd file (empty: off)")
+                                     "counting a timeout and publishing the observation again")
+    obs_timeout_s: float = _opt(2.0, "in real time, seconds after which an unanswered "
+                                "observation no longer blocks asking for a new one")
+    wait_for: tuple[str, ...] = _opt(("edge", "server"), "liveliness roles "
+                                     "(sparc/<robot>/alive/<role>) that must be up before the "
+                                     "first episode (empty: start at once)")
+    startup_timeout_s: float = _opt(180.0, "seconds to wait for the --wait-for roles before "
+                                    "giving up")
+    results_json: str = _opt("", "write per-episode results (success, steps, stalls, "
+                             "latency) and telemetry to this JSON file (empty: off)")
+    rerun: str = _opt("", "record camera frames, actions and latency to this .rrd file "
+                      "(empty: off)")
     telemetry_period_s: float = _telemetry()
     zenoh: ZenohConfig = _zenoh()
 
@@ -189,19 +231,26 @@ class SimConfig:
         _check_common(self)
         _check_size(self)
         if not self.task.isidentifier():
-            raise ConfigError(f"task={self.task!r} is not a robosuite environment name")
+            raise ConfigError(f"task={self.task!r} is not a task name")
         _positive("control_freq", self.control_freq)
         if self.episodes < 1:
             raise ConfigError(f"episodes={self.episodes} must be at least 1")
         if any(s < 0 for s in self.seeds):
             raise ConfigError(f"seeds={list(self.seeds)} must be non-negative")
-        if self.horizon < 1:
-            raise ConfigError(f"horizon={self.horizon} must be at least 1")
+        if self.horizon < 0:
+            raise ConfigError(f"horizon={self.horizon} must be 0 (the task's) or positive")
         if not 0.0 <= self.chunk_size_threshold <= 1.0:
             raise ConfigError(f"chunk_size_threshold={self.chunk_size_threshold} is not in 0..1")
         _choice("aggregation", self.aggregation, AGGREGATIONS)
         _choice("run_mode", self.run_mode, RUN_MODES)
         _positive("lockstep_timeout_s", self.lockstep_timeout_s)
+        _positive("obs_timeout_s", self.obs_timeout_s)
+        _positive("startup_timeout_s", self.startup_timeout_s)
+        try:
+            for role in self.wait_for:
+                keys.check_name(role, "wait_for role")
+        except keys.InvalidName as e:
+            raise ConfigError(str(e)) from e
         if self.rerun and not self.rerun.endswith(".rrd"):
             raise ConfigError(f"rerun={self.rerun!r} must name a .rrd file")
 

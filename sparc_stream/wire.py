@@ -361,6 +361,9 @@ class Frame(Message):
     camera: str = ""
     capture_ns: int = 0
     timings: dict[str, float] = field(default_factory=dict)
+    # The observation (Obs.seq) whose camera frame this is; -1 outside a robot stream
+    # (`sparc compress`). ``seq`` stays the codec stream's own number, used by depends_on.
+    obs_seq: int = -1
 
     def validate(self) -> None:
         if not (0 < self.height <= MAX_IMAGE_SIDE and 0 < self.width <= MAX_IMAGE_SIDE):
@@ -368,6 +371,8 @@ class Frame(Message):
         _non_negative("frame.seq", self.seq)
         _non_negative("frame.latent_bytes", self.latent_bytes)
         _non_negative("frame.capture_ns", self.capture_ns)
+        if self.obs_seq < -1:
+            raise FieldError(f"frame.obs_seq {self.obs_seq} is below -1")
         if any(not 0 <= d < self.seq for d in self.depends_on):
             raise FieldError(f"frame {self.seq}: depends_on {self.depends_on} holds a seq that "
                              "is not an earlier frame")

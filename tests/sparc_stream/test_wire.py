@@ -17,7 +17,8 @@ def samples() -> dict[str, wire.Message]:
                             width=128, seq=7, refresh=False, depends_on=(6,),
                             state_checksum=305419896, payload=b"\x00\x01\xfe\xff",
                             latent_bytes=3, robot="robot0", camera="agentview",
-                            capture_ns=1_700_000_000_000_000_000, timings={"encode_ms": 4.5}),
+                            capture_ns=1_700_000_000_000_000_000, timings={"encode_ms": 4.5},
+                            obs_seq=7),
         "obs": wire.Obs(seq=7, capture_ns=1_700_000_000_000_000_000, robot="robot0", task="Lift",
                         instruction="lift the red cube",
                         state=np.array([0.5, -1.0, 2.25], np.float32),
@@ -37,13 +38,15 @@ def samples() -> dict[str, wire.Message]:
 # Protocol version 1. A change here is a wire-format change: bump PROTOCOL_VERSION
 # on purpose, then regenerate these, never the other way round.
 GOLDEN = {
+    # Frame.obs_seq was added after the first golden bytes (the map grew from 0x11 to 0x12
+    # entries); frames written before it still decode, see test_frame_without_obs_seq.
     "frame": (
-        "de0011a17601a174a56672616d65a5636f646563aa68797065727072696f72a56d6f64656ca862622d36342d"
+        "de0012a17601a174a56672616d65a5636f646563aa68797065727072696f72a56d6f64656ca862622d36342d"
         "3936ac776569676874735f68617368a461623132a6686569676874cc80a57769647468cc80a373657107a772"
         "656672657368c2aa646570656e64735f6f6e9106ae73746174655f636865636b73756dce12345678a7706179"
         "6c6f6164c4040001feffac6c6174656e745f627974657303a5726f626f74a6726f626f7430a663616d657261"
         "a96167656e7476696577aa636170747572655f6e73cf17979cfe362a0000a774696d696e677381a9656e636f"
-        "64655f6d73cb4012000000000000"
+        "64655f6d73cb4012000000000000a76f62735f73657107"
     ),
     "obs": (
         "8ba17601a174a36f6273a373657107aa636170747572655f6e73cf17979cfe362a0000a5726f626f74a6726f"
@@ -112,6 +115,14 @@ def test_round_trip(kind):
             ref = getattr(msg, f.name)
             assert v.dtype == ref.dtype and v.shape == ref.shape
             assert not v.flags.writeable  # a read-only view of the received bytes
+
+
+def test_frame_without_obs_seq_decodes_as_minus_one():
+    body = body_of(samples()["frame"])
+    del body["obs_seq"]  # a frame written before the field existed (`sparc compress` files)
+    assert wire.Frame.from_bytes(packed(body)).obs_seq == -1
+    with pytest.raises(wire.FieldError, match="obs_seq -2 is below -1"):
+        dataclasses.replace(samples()["frame"], obs_seq=-2)
 
 
 def test_equality_sees_array_contents_and_dtype():

@@ -1,0 +1,150 @@
+"""Frames + observations -> complete observations, by obs seq, in stream order.
+
+Each camera's frames queue here in the order they arrived (a stream decoder
+must see them in that order) and are handed out for decoding once their
+observation, which carries the robot state the decoder needs, is known. An
+observation is complete when every camera it names has a decoded image.
+
+Frames are decoded even for observations that can no longer be served (an
+older one, one whose other camera failed): a stream decoder's memory must see
+every frame. Only the images are thrown away. When an observation completes,
+every incomplete one that arrived before it is dropped: each camera has
+decoded past it, so it can never complete. Not thread-safe: the server's
+decode thread owns it.
+"""
+
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sparc_stream import wire
+
+MAX_RECORDS = 256  # observations remembered at once (their state decodes late frames)
+MAX_QUEUED = 32  # frames queued per camera, waiting for their observation
+
+
+@dataclass
+class Arrival:
+    """A frame as the server received it."""
+
+    frame: wire.Frame
+    received_ns: int  # wall clock
+    received: float  # perf_counter seconds
+    wire_bytes: int
+
+
+@dataclass
+class Record:
+    obs: wire.Obs
+    arrived: float  # perf_counter seconds
+    images: dict[str, np.ndarray] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    first_frame: float | None = None  # perf_counter when its first frame arrived
+    state: str = "open"  # open | done | dead
+
+
+@dataclass(frozen=True)
+class Complete:
+    """An observation with every camera decoded, ready for the policy."""
+
+    obs: wire.Obs
+    images: dict[str, np.ndarray]
+    timings: dict[str, float]
+    first_frame: float  # perf_counter when its first frame arrived
+    completed: float  # perf_counter
+
+
+class Assembler:
+    def __init__(self, cameras: tuple[str, ...], max_age_s: float) -> None:
+        self.cameras = cameras
+        self.max_age_s = max_age_s
+        self._records: collections.OrderedDict[int, Record] = collections.OrderedDict()
+        self._queues: dict[str, collections.deque[Arrival]] = {
+            c: collections.deque() for c in cameras}
+        self.dropped: collections.Counter[str] = collections.Counter()
+
+    def add_obs(self, obs: wire.Obs, now: float) -> None:
+        old = self._records.pop(obs.seq, None)
+        if old is not None and old.state == "open":
+            self.dropped["obs_replaced"] += 1  # the same seq again: a restarted robot
+        self._records[obs.seq] = Record(obs, now)
+        while len(self._records) > MAX_RECORDS:
+            _, rec = self._records.popitem(last=False)
+            if rec.state == "open":
+                self.dropped["obs_evicted"] += 1
+
+    def add_frame(self, camera: str, arrival: Arrival) -> None:
+        queue = self._queues[camera]
+        if len(queue) >= MAX_QUEUED:
+            queue.popleft()
+            self.dropped[f"frame_overflow.{camera}"] += 1
+        queue.append(arrival)
+        rec = self._records.get(arrival.frame.obs_seq)
+        if rec is not None and rec.first_frame is None:
+            rec.first_frame = arrival.received
+
+    def next_decodable(self) -> tuple[str, Arrival, wire.Obs] | None:
+        """The head frame of some camera whose observation is known, taken off its queue."""
+        for cam, queue in self._queues.items():
+            if queue and queue[0].frame.obs_seq in self._records:
+                arrival = queue.popleft()
+                rec = self._records[arrival.frame.obs_seq]
+                if rec.first_frame is None:
+                    rec.first_frame = arrival.received
+                return cam, arrival, rec.obs
+        return None
+
+    def decoded(self, camera: str, obs_seq: int, image: np.ndarray,
+                timings: dict[str, float], now: float) -> Complete | None:
+        rec = self._records.get(obs_seq)
+        if rec is None or rec.state != "open":
+            self.dropped["frame_late"] += 1  # decoded for the stream's memory, image unused
+            return None
+        rec.images[camera] = image
+        rec.timings.update(timings)
+        if any(c not in rec.images for c in rec.obs.cameras):
+            return None
+        rec.state = "done"
+        self._drop_older_than(obs_seq)
+        return Complete(rec.obs, rec.images, rec.timings, rec.first_frame or rec.arrived, now)
+
+    def failed(self, obs_seq: int) -> None:
+        """A frame of this observation could not be decoded: it will never complete."""
+        rec = self._records.get(obs_seq)
+        if rec is not None and rec.state == "open":
+            rec.state = "dead"
+            rec.images.clear()
+            self.dropped["obs_decode_failed"] += 1
+
+    def expire(self, now: float) -> None:
+        """Give up on observations and queued frames older than ``max_age_s``."""
+        deadline = now - self.max_age_s
+        for rec in self._records.values():
+            if rec.state == "open" and rec.arrived < deadline:
+                rec.state = "dead"
+                rec.images.clear()
+                self.dropped["obs_timeout"] += 1
+        # Records keep their state twice as long, for frames that are late but still decode.
+        while self._records and next(iter(self._records.values())).arrived < deadline - (
+                self.max_age_s):
+            self._records.popitem(last=False)
+        for cam, queue in self._queues.items():
+            while queue and queue[0].received < deadline and (
+                    queue[0].frame.obs_seq not in self._records):
+                queue.popleft()
+                self.dropped[f"frame_without_obs.{cam}"] += 1
+
+    def queued(self) -> int:
+        return sum(len(q) for q in self._queues.values())
+
+    def _drop_older_than(self, obs_seq: int) -> None:
+        for seq, rec in self._records.items():
+            if seq == obs_seq:
+                break  # records are in arrival order
+            if rec.state == "open":
+                rec.state = "dead"
+                rec.images.clear()
+                self.dropped["obs_incomplete"] += 1
