@@ -44,7 +44,8 @@ def _build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, dict]:
         else:
             if parts[0] not in groups:
                 g = subs.add_parser(parts[0], help=f"{parts[0]} commands")
-                groups[parts[0]] = g.add_subparsers(dest="subcommand", metavar="WHAT", required=True)
+                groups[parts[0]] = g.add_subparsers(dest="subcommand", metavar="WHAT",
+                                                    required=True)
             p = groups[parts[0]].add_parser(parts[1], help=help_, description=help_)
         p.set_defaults(_module=module)
         targets[name] = module
@@ -56,7 +57,14 @@ def _build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, dict]:
 
 
 def _wants(argv: list[str], parts: list[str]) -> bool:
-    words = [a for a in argv if not a.startswith("-")]
+    words, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--log-level":  # the one top-level option that takes a value
+            skip = True
+        elif not a.startswith("-"):
+            words.append(a)
     return words[: len(parts)] == parts
 
 

@@ -117,11 +117,21 @@ def loopback(port: int | None = None) -> str:
     return f"tcp/127.0.0.1:{port}"
 
 
+# The transmit-queue settings of deploy/zenoh/peer.json5 (tests keep the two equal), the
+# default when no config file is given: with Zenoh's own (2 batches, 1 ms before a drop)
+# a loaded CPU drops one camera's frame out of a burst of three.
+TRANSPORT = {"link": {"tx": {"queue": {
+    "size": {"control": 2, "real_time": 4, "interactive_high": 8, "interactive_low": 4,
+             "data_high": 8, "data": 4, "data_low": 4, "background": 2},
+    "congestion_control": {"drop": {"wait_before_drop": 20000}}}}},
+    "shared_memory": {"enabled": True}}
+
+
 def build_config(cfg: ZenohConfig) -> zenoh.Config:
     cfg.validate()
     try:
         zcfg = (zenoh.Config.from_file(str(cfg.zenoh_config)) if cfg.zenoh_config is not None
-                else zenoh.Config.from_json5("{}"))
+                else zenoh.Config.from_json5(json.dumps({"transport": TRANSPORT})))
         for key, value in cfg.overrides().items():
             zcfg.insert_json5(key, json.dumps(value))
     except zenoh.ZError as e:

@@ -1,0 +1,386 @@
+"""`sparc sim`: the robot. Runs episodes of a task, asks the edge and server for actions.
+
+    sparc sim --task lift --seeds 42 43 44 --connect tcp/127.0.0.1:7447 \\
+        --run-mode realtime --results-json runs/sim.json
+
+An observation (rendered only when one is needed) goes out as raw frames plus
+an obs message (see :mod:`sim_client.link`); the chunk answering it feeds an
+:class:`~sim_client.action_queue.ActionQueue` at the control step the
+observation was taken.
+
+* **realtime**: the wall clock runs at ``control_freq``, one action per tick.
+  A new observation is asked for when the queue falls to the threshold and
+  none is in flight (or the one in flight is older than ``obs_timeout_s``).
+  An empty queue is a stall: the arm holds its pose and the gripper keeps its
+  last command (a zero gripper action would half-open it and drop the cube).
+* **lockstep** (reproducible evaluation, what `sparc eval` does without a
+  network): publish, wait for the answer (a timeout publishes again and is
+  counted), execute the first ``chunk * (1 - threshold)`` actions, repeat.
+
+Per episode: success, steps, stalls, timeouts and the latency from obs publish
+to actions receive; with ``--results-json`` the episodes, one record per
+answered observation and the telemetry go to a JSON file.
+"""
+
+from __future__ import annotations
+
+import logging
+import pathlib
+import signal
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_client import results
+from sim_client.action_queue import ActionQueue
+from sim_client.link import Answer, RobotLink, Sent, StartupTimeout
+from sim_client.results import EpisodeResult
+from sparc_stream import wire
+from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_from_args
+from sparc_stream.daemon_config import SimConfig
+from sparc_stream.session import SessionError, open_session
+from sparc_stream.telemetry import Metrics
+from sparc_stream.types import ACTION_DIM
+
+log = logging.getLogger(__name__)
+
+EXIT_INTERRUPTED = 130
+EXIT_NO_PEERS = 3
+GRIPPER_OPEN = -1.0  # robosuite's Panda gripper: -1 open, +1 closed
+
+
+@dataclass
+class _Pending:
+    """A published observation waiting for its chunk."""
+
+    step: int
+    capture_start: float  # perf_counter before rendering
+    capture_ms: float
+    sent: Sent
+
+
+class SimClient:
+    """Runs episodes on ``env`` through ``link``; ``stop`` ends the run between ticks."""
+
+    def __init__(self, cfg: SimConfig, env, link: RobotLink, metrics: Metrics,
+                 stop: threading.Event, recorder=None) -> None:
+        self.cfg, self.env, self.link, self.metrics = cfg, env, link, metrics
+        self.stop = stop
+        self.recorder = recorder
+        self.horizon = cfg.horizon or env.horizon
+        self.instruction = cfg.instruction or env.instruction
+        self.chunk_size: int | None = None  # learned from the first chunk
+        self.results: list[EpisodeResult] = []
+        self.records: list[dict] = []  # one per answered observation
+        self.total_steps = 0
+        self._pending: dict[int, _Pending] = {}
+        self._gripper = GRIPPER_OPEN
+        self._next_telemetry = time.monotonic()
+
+    def run(self) -> bool:
+        """Every episode of the config; False if stopped before the end."""
+        for index, seed in enumerate(self.cfg.episode_seeds()):
+            if self.stop.is_set():
+                return False
+            result = self.run_episode(index, seed)
+            self.results.append(result)
+            log.info("episode %d (seed %d): %s in %d steps, %d stalls, %d timeouts, %.1f s",
+                     index, seed, "success" if result.success else "failure", result.steps,
+                     result.stalls, result.timeouts, result.wall_s)
+        return not self.stop.is_set()
+
+    def run_episode(self, index: int, seed: int) -> EpisodeResult:
+        t0 = time.perf_counter()
+        self.env.reset(seed)
+        self._pending.clear()
+        self._gripper = GRIPPER_OPEN
+        for answer in self.link.answers():  # left over from the previous episode
+            self._stale(answer)
+        ep = EpisodeResult(index, seed)
+        if self.cfg.run_mode == "lockstep":
+            self._lockstep(ep)
+        else:
+            self._realtime(ep)
+        ep.wall_s = round(time.perf_counter() - t0, 3)
+        ep.interrupted = self.stop.is_set() and not ep.success and ep.steps < self.horizon
+        self.metrics.count("episodes")
+        self.metrics.count("successes", int(ep.success))
+        if self.recorder is not None:
+            self.recorder.episode(self.total_steps, index, seed, ep.success)
+        self._telemetry(force=True)
+        return ep
+
+    # ------------------------------------------------------------ the two modes
+
+    def _realtime(self, ep: EpisodeResult) -> None:
+        period = 1.0 / self.cfg.control_freq
+        queue: ActionQueue | None = self._new_queue()
+        in_flight: _Pending | None = None
+        next_tick = time.perf_counter()
+        while not self.stop.is_set():
+            for answer in self.link.answers():
+                got = self._accept(answer, ep)
+                if got is None:
+                    continue
+                pending, msg = got
+                if queue is None:  # the first chunk ever tells the chunk size
+                    queue = self._new_queue(len(msg.actions))
+                    queue.next_step = ep.steps
+                before = queue.dropped
+                queue.add_chunk(pending.step, msg.actions)
+                ep.dropped_actions += queue.dropped - before
+                self.metrics.drop("actions", queue.dropped - before)
+                if in_flight is not None and msg.obs_seq >= in_flight.sent.seq:
+                    in_flight = None
+            if queue is None or queue.needs_observation():
+                if in_flight is not None and (time.perf_counter() - in_flight.sent.published
+                                              > self.cfg.obs_timeout_s):
+                    ep.timeouts += 1
+                    self.metrics.count("obs_timeouts")
+                    in_flight = None
+                if in_flight is None:
+                    in_flight = self._observe(ep)
+            action = queue.pop() if queue is not None else None
+            if self._execute(action, ep, len(queue) if queue is not None else 0):
+                return
+            self._telemetry()
+            next_tick += period
+            delay = next_tick - time.perf_counter()
+            if delay > 0:
+                self.stop.wait(delay)
+            elif -delay > period:  # too far behind to catch up: drop the missed ticks
+                ep.overruns += 1
+                self.metrics.count("overruns")
+                next_tick = time.perf_counter()
+
+    def _lockstep(self, ep: EpisodeResult) -> None:
+        while not self.stop.is_set():
+            pending = self._observe(ep)
+            msg = self._await(pending, ep)
+            if msg is None:
+                if self.stop.is_set():
+                    return
+                ep.timeouts += 1
+                self.metrics.count("lockstep_timeouts")
+                log.warning("no actions for obs %d within %.1f s: publishing again",
+                            pending.sent.seq, self.cfg.lockstep_timeout_s)
+                continue
+            n = max(1, int(len(msg.actions) * (1.0 - self.cfg.chunk_size_threshold)))
+            for action in msg.actions[:n]:
+                if self._execute(action, ep, 0):
+                    return
+
+    def _await(self, pending: _Pending, ep: EpisodeResult) -> wire.Actions | None:
+        deadline = time.perf_counter() + self.cfg.lockstep_timeout_s
+        while not self.stop.is_set():
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                return None
+            answer = self.link.wait_answer(min(left, 0.1))
+            self._telemetry()
+            if answer is None:
+                continue
+            got = self._accept(answer, ep)
+            if got is not None and got[1].obs_seq == pending.sent.seq:
+                return got[1]
+        return None
+
+    # ------------------------------------------------------------ steps
+
+    def _new_queue(self, chunk_size: int | None = None) -> ActionQueue | None:
+        self.chunk_size = self.chunk_size or chunk_size
+        if self.chunk_size is None:
+            return None
+        return ActionQueue(self.chunk_size, self.cfg.chunk_size_threshold, self.cfg.aggregation)
+
+    def _observe(self, ep: EpisodeResult) -> _Pending:
+        start = time.perf_counter()
+        capture_ns = time.time_ns()
+        images = {c: self.env.render_camera(c) for c in self.cfg.cameras}
+        state = self.env.observe(with_images=False).state
+        capture_ms = (time.perf_counter() - start) * 1e3
+        sent = self.link.publish(images, state, self.env.task, self.instruction, capture_ns)
+        pending = _Pending(ep.steps, start, capture_ms, sent)
+        self._pending[sent.seq] = pending
+        ep.observations += 1
+        self.metrics.count("observations")
+        self.metrics.observe("capture_ms", capture_ms)
+        self.metrics.observe("publish_ms", sent.publish_ms)
+        if self.recorder is not None:
+            self.recorder.frames(sent.seq, self.total_steps, images)
+        return pending
+
+    def _accept(self, answer: Answer,
+                ep: EpisodeResult) -> tuple[_Pending, wire.Actions] | None:
+        """Match a chunk to the observation it answers; None (counted) if it answers none."""
+        msg = answer.msg
+        pending = self._pending.pop(msg.obs_seq, None)
+        if pending is None:
+            ep.stale_answers += 1
+            self._stale(answer)
+            return None
+        roundtrip = (answer.received - pending.sent.published) * 1e3
+        e2e = (answer.received - pending.capture_start) * 1e3
+        ep.chunks += 1
+        ep.roundtrip_ms.append(roundtrip)
+        self.metrics.count("chunks")
+        self.metrics.observe("roundtrip_ms", roundtrip)
+        self.metrics.observe("e2e_ms", e2e)
+        self.records.append({
+            "episode": ep.index, "seq": msg.obs_seq, "step": pending.step,
+            "capture_ms": pending.capture_ms, "publish_ms": pending.sent.publish_ms,
+            "roundtrip_ms": roundtrip, "e2e_ms": e2e, "raw_bytes": pending.sent.raw_bytes,
+            "obs_bytes": pending.sent.obs_bytes,
+            "late_steps": ep.steps - pending.step, "chunk": len(msg.actions),
+            "server_id": msg.server_id, "server": dict(msg.timings)})
+        if self.recorder is not None:
+            self.recorder.answer(msg.obs_seq, self.total_steps, roundtrip, e2e, msg.actions)
+        return pending, msg
+
+    def _stale(self, answer: Answer) -> None:
+        n = self.metrics.count("actions_stale")
+        if n <= 10:
+            log.info("chunk for obs %d answers no observation of this episode: ignored",
+                     answer.msg.obs_seq)
+
+    def _execute(self, action: np.ndarray | None, ep: EpisodeResult, queue_len: int) -> bool:
+        """One control step; True when the episode is over (success or horizon)."""
+        stalled = action is None
+        if stalled:
+            ep.stalls += 1
+            ep.stalls_before_first_chunk += int(ep.chunks == 0)
+            self.metrics.stall()
+            action = np.zeros(ACTION_DIM, np.float32)
+            action[-1] = self._gripper
+        self._gripper = float(action[-1])
+        with self.metrics.timer("step_ms"):
+            self.env.step(action)
+        ep.steps += 1
+        self.total_steps += 1
+        if self.recorder is not None:
+            self.recorder.action(self.total_steps, action, stalled, queue_len)
+        if self.env.success():
+            ep.success = True
+            return True
+        return ep.steps >= self.horizon
+
+    def _telemetry(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now >= self._next_telemetry:
+            self.link.publish_telemetry()
+            self._next_telemetry = now + self.cfg.telemetry_period_s
+
+
+# ------------------------------------------------------------------ entry points
+
+
+def _check_env_config(cfg: SimConfig, tasks: dict) -> None:
+    if cfg.task not in tasks:
+        raise ConfigError(f"task={cfg.task!r} is not one of {sorted(tasks)}")
+    if cfg.image_height != cfg.image_width:
+        raise ConfigError(f"the sim renders square frames: image_height={cfg.image_height} "
+                          f"!= image_width={cfg.image_width}")
+
+
+def main(cfg: SimConfig, stop: threading.Event | None = None, env=None,
+         ready: threading.Event | None = None) -> int:
+    """Run the episodes of ``cfg``; 0 when all ran, 130 when stopped, 3 when no peers came.
+
+    ``ready`` is set once the env and the Zenoh session are up (from then on ``stop``
+    ends the run cleanly; before, building the env cannot be interrupted by an event).
+    """
+    cfg.validate()
+    stop = stop or threading.Event()
+    from sim_client.envs import CAMERAS, TASKS, make_env  # MuJoCo: only when the sim runs
+
+    _check_env_config(cfg, TASKS)
+    unknown = [c for c in cfg.cameras if c not in CAMERAS]
+    if unknown:
+        raise ConfigError(f"cameras {unknown} are not sim cameras {list(CAMERAS)}")
+    own_env = env is None
+    seeds = cfg.episode_seeds()
+    env = env if env is not None else make_env(cfg.task, image_size=cfg.image_height,
+                                               seed=seeds[0])
+    metrics = Metrics(f"sim:{cfg.robot}")
+    recorder = None
+    client: SimClient | None = None
+    t0 = time.perf_counter()
+    complete = False
+    try:
+        if cfg.rerun:
+            from sim_client.recording import SimRecorder
+
+            recorder = SimRecorder(cfg.rerun, cfg.robot)
+        with open_session(cfg.zenoh) as zs:
+            link = RobotLink(zs, cfg.robot, cfg.cameras, cfg.image_height * cfg.image_width * 3,
+                             metrics, use_shm=cfg.zenoh.shared_memory)
+            if ready is not None:
+                ready.set()
+            try:
+                if not link.wait_for_roles(cfg.wait_for, cfg.startup_timeout_s, stop):
+                    return EXIT_INTERRUPTED
+                client = SimClient(cfg, env, link, metrics, stop, recorder)
+                complete = client.run()
+            except StartupTimeout as e:
+                log.error("%s", e)
+                return EXIT_NO_PEERS
+            finally:
+                link.publish_telemetry()
+                link.close()
+    finally:
+        if recorder is not None:
+            recorder.close()
+        if own_env:
+            env.close()
+        if client is not None:
+            report = results.report(cfg, client, metrics, complete,
+                                    time.perf_counter() - t0)
+            print(results.format_table(report))
+            if cfg.results_json:
+                results.write_json(pathlib.Path(cfg.results_json), report)
+    return 0 if complete else EXIT_INTERRUPTED
+
+
+def add_arguments(parser) -> None:
+    add_dataclass_arguments(parser, SimConfig)
+
+
+def install_stop_handlers(stop: threading.Event, ready: threading.Event) -> dict:
+    """SIGINT/SIGTERM set ``stop`` once ``ready``; before that (building the env, seconds)
+    they interrupt at once. A second signal gets the default (immediate) behaviour."""
+    previous = {}
+
+    def handler(signum, frame):
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+        if not ready.is_set():
+            raise KeyboardInterrupt(signal.Signals(signum).name)
+        log.info("%s: stopping after this control step", signal.Signals(signum).name)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, handler)
+    return previous
+
+
+def run(args) -> int:
+    try:
+        cfg = dataclass_from_args(SimConfig, args)
+    except ConfigError as e:
+        log.error("%s", e)
+        return 2
+    stop, ready = threading.Event(), threading.Event()
+    previous = install_stop_handlers(stop, ready)
+    try:
+        return main(cfg, stop, ready=ready)
+    except (ConfigError, SessionError) as e:
+        log.error("%s", e)
+        return 2
+    except KeyboardInterrupt as e:
+        log.info("%s before the first episode: stopped", e)
+        return EXIT_INTERRUPTED
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)

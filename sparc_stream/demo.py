@@ -1,0 +1,290 @@
+"""`sparc demo`: the sim, the edge and the server as three processes on loopback, one table.
+
+    sparc demo                                   # 5 Lift episodes, shipped policy and codec
+    sparc demo --codec jpeg --codec-option quality=50 --episodes 10 --json runs/demo.json
+    sparc demo --rerun runs/demo.rrd             # frames, decoded frames, bits, masks, latency
+
+Each daemon is a child process (``python -m sparc_stream.cli server|edge|sim``)
+and a Zenoh peer on its own 127.0.0.1 port, connected to the others explicitly
+(no router, multicast and gossip scouting off). The demo itself is a fourth
+peer that listens for telemetry (and, with ``--rerun``, for every frame).
+When the sim has run its episodes the demo stops the edge and the server,
+reads the sim's results and prints success, bpp, bytes on the wire and the
+per-stage latency (see :mod:`sparc_stream.demo_report`). A child that dies
+fails the demo with its log tail; Ctrl-C stops every child (SIGTERM, then
+SIGKILL after a timeout). This module imports no torch and no MuJoCo: the
+children do the work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import pathlib
+import signal
+import sys
+import time
+from typing import Any
+
+import yaml
+
+from sparc_stream import demo_capture, demo_report
+from sparc_stream.config import ConfigError
+from sparc_stream.procs import Child, ChildFailed, Group
+from sparc_stream.session import TRANSPORT, ZenohConfig, loopback, open_session
+
+log = logging.getLogger(__name__)
+
+ROBOT = "robot0"
+DEFAULT_EPISODES = 5
+DEFAULT_SEED = 42  # `sparc eval`'s default: episode i uses seed 42 + i
+EXIT_FAILED, EXIT_INTERRUPTED = 1, 130
+ROLES = ("server", "edge", "sim")  # start order; they stop in reverse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default="lift", help="task to run (lift, stack, pickplacecan)")
+    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
+                   help="episodes to run (default %(default)s: about two minutes on 2 CPU cores)")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                   help="episode i uses seed SEED + i, as `sparc eval` does")
+    p.add_argument("--run-mode", choices=("realtime", "lockstep"), default="realtime",
+                   help="realtime: 20 Hz wall clock with the async action queue; lockstep: "
+                        "the sim waits for every chunk (what `sparc eval` measures)")
+    p.add_argument("--control-freq", type=float, default=20.0,
+                   help="realtime: control steps per wall-clock second; below the env's 20 Hz "
+                        "the sim runs in slow motion, for machines too slow to serve 20 Hz")
+    p.add_argument("--codec", default="hyperprior",
+                   help="codec of every camera stream (any codec.registry name: hyperprior, "
+                        "sparc, jpeg, webp, h264, raw, ...)")
+    p.add_argument("--codec-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="codec option, repeatable (quality=50, crf=38, mask_ratio=0.5); each "
+                        "side gets the options its constructor takes")
+    p.add_argument("--codec-weights", default="",
+                   help="weights of a learned codec (empty: the shipped codec/zoo model)")
+    p.add_argument("--policy-path", default="",
+                   help="policy checkpoint (empty: the shipped server/zoo/default_policy)")
+    p.add_argument("--image-size", type=int, default=128, help="camera frame side in pixels")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of edge and server")
+    p.add_argument("--json", type=pathlib.Path, default=None, help="write the figures here")
+    p.add_argument("--rerun", type=pathlib.Path, default=None, metavar="PATH.rrd",
+                   help="record camera and decoded frames, bit allocation, masks, bpp, "
+                        "latency and actions to this rerun file")
+    p.add_argument("--workdir", type=pathlib.Path, default=None,
+                   help="logs and results of the children (default: runs/demo/<time>)")
+    p.add_argument("--startup-timeout", type=float, default=300.0,
+                   help="seconds the sim waits for the edge and the server to come up")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="give up when the sim has not finished after this many seconds")
+    p.add_argument("--stop-timeout", type=float, default=15.0,
+                   help="seconds a child gets to stop after SIGTERM before SIGKILL")
+
+
+def _options(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--codec-option expects KEY=VALUE, got {item!r}")
+        out[key.replace("-", "_")] = value
+    return out
+
+
+def split_codec_options(codec: str, options: dict[str, str]) -> tuple[dict, dict]:
+    """(edge options, server options): each side's constructor takes only its own."""
+    if not options:
+        return {}, {}
+    import inspect
+
+    from codec.registry import _classes  # only with options: a learned codec imports torch
+
+    params = [set(inspect.signature(cls).parameters) for cls in _classes(codec)]
+    unknown = sorted(set(options) - params[0] - params[1])
+    if unknown:
+        raise ConfigError(f"codec {codec!r} takes no option(s) {unknown}")
+    return tuple({k: v for k, v in options.items() if k in p} for p in params)  # type: ignore
+
+
+def _kv(options: dict[str, str]) -> list[str]:
+    return ["--codec-options", *(f"{k}={v}" for k, v in options.items())] if options else []
+
+
+def _zenoh(listen: str, connect: list[str], config: pathlib.Path) -> list[str]:
+    return ["--mode", "peer", "--listen", listen, "--connect", *connect, "--zenoh-config",
+            str(config), "--no-multicast-scouting", "--no-gossip-scouting"]
+
+
+def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib.Path,
+                edge_opts: dict, server_opts: dict) -> dict[str, list[str]]:
+    """The command line of each daemon; every peer connects to those started before it."""
+    # One token: the CLI finds the subcommand among the words that do not start with "-".
+    base = [sys.executable, "-m", "sparc_stream.cli", "--log-level=INFO"]
+    common = ["--robot", ROBOT, "--telemetry-period-s", "1.0"]
+    codec = ["--codec", args.codec, *(["--codec-weights", args.codec_weights]
+                                      if args.codec_weights else [])]
+    size = ["--image-height", str(args.image_size), "--image-width", str(args.image_size)]
+    seeds = [str(args.seed + i) for i in range(args.episodes)]
+    return {
+        "server": [*base, "server", *common, *codec, *_kv(server_opts),
+                   *(["--policy-path", args.policy_path] if args.policy_path else []),
+                   "--threads", str(args.threads),
+                   *_zenoh(eps["server"], [eps["observer"]], zconf)],
+        "edge": [*base, "edge", *common, *codec, *_kv(edge_opts), *size,
+                 "--threads", str(args.threads),
+                 *_zenoh(eps["edge"], [eps["observer"], eps["server"]], zconf)],
+        "sim": [*base, "sim", *common, "--task", args.task, *size, "--seeds", *seeds,
+                "--run-mode", args.run_mode, "--control-freq", str(args.control_freq),
+                "--results-json", str(workdir / "sim.json"),
+                "--startup-timeout-s", str(args.startup_timeout),
+                *(["--rerun", str(workdir / "sim.rrd")] if args.rerun else []),
+                *_zenoh(eps["sim"], [eps["observer"], eps["server"], eps["edge"]], zconf)],
+    }
+
+
+def _write_zenoh_config(workdir: pathlib.Path) -> pathlib.Path:
+    path = workdir / "zenoh.json5"
+    path.write_text(json.dumps({"transport": TRANSPORT}, indent=2) + "\n")
+    return path
+
+
+class _Progress:
+    """Echo the sim's episode lines while the demo waits."""
+
+    def __init__(self, path: pathlib.Path) -> None:
+        self._path, self._offset = path, 0
+
+    def __call__(self) -> None:
+        try:
+            with open(self._path, "rb") as f:
+                f.seek(self._offset)
+                data = f.read()
+        except FileNotFoundError:
+            return
+        end = data.rfind(b"\n") + 1
+        self._offset += end
+        for line in data[:end].decode(errors="replace").splitlines():
+            if "sim_client.daemon: episode" in line or "peers up" in line:
+                print("  " + line.split(": ", 1)[-1], flush=True)
+
+
+def _wait_for_sim(group: Group, sim_log: pathlib.Path, timeout: float | None) -> int:
+    progress = _Progress(sim_log)
+    deadline = None if timeout is None else time.monotonic() + timeout
+    sim = next(c for c in group.children if c.name == "sim")
+    while True:
+        progress()
+        group.check(allowed=("sim",))
+        code = sim.poll()
+        if code is not None:
+            progress()
+            return code
+        if deadline is not None and time.monotonic() > deadline:
+            raise TimeoutError(f"the sim has not finished after {timeout:.0f} s")
+        time.sleep(0.25)
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+def _supervise(args, group: Group, observer_cfg: ZenohConfig, workdir: pathlib.Path):
+    """Run the children until the sim is done; stop them all, whatever happens. The observer."""
+    with open_session(observer_cfg) as zs:
+        observer = demo_capture.Observer(zs, ROBOT, capture=args.rerun is not None)
+        try:
+            group.start()
+            code = _wait_for_sim(group, workdir / "sim.log", args.timeout)
+            if code != 0:
+                raise next(c for c in group.children if c.name == "sim").failure()
+        finally:
+            # A second Ctrl-C must not cut the shutdown short and leave children behind;
+            # SIGKILL after --stop-timeout bounds it.
+            sigint = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            try:
+                group.stop(args.stop_timeout)
+            finally:
+                signal.signal(signal.SIGINT, sigint)
+            observer.close()
+    return observer
+
+
+def run_demo(args) -> int:
+    if args.episodes < 1:
+        raise ConfigError(f"--episodes {args.episodes} must be at least 1")
+    if not args.control_freq > 0:
+        raise ConfigError(f"--control-freq {args.control_freq} must be positive")
+    if args.rerun is not None and args.rerun.suffix != ".rrd":
+        raise ConfigError(f"--rerun {args.rerun} must name a .rrd file")
+    edge_opts, server_opts = split_codec_options(args.codec, _options(args.codec_option))
+    workdir = args.workdir or pathlib.Path("runs/demo") / time.strftime("%Y%m%d-%H%M%S")
+    workdir.mkdir(parents=True, exist_ok=True)
+    zconf = _write_zenoh_config(workdir)
+    eps = {name: loopback() for name in (*ROLES, "observer")}
+    argvs = child_argvs(args, eps, workdir, zconf, edge_opts, server_opts)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    group = Group(Child(name, argvs[name], workdir / f"{name}.log", env) for name in ROLES)
+    observer_cfg = ZenohConfig(mode="peer", listen=(eps["observer"],), zenoh_config=zconf,
+                               gossip_scouting=False, scouting_delay_ms=0)
+    print(f"sparc demo: {args.episodes} {args.task} episodes, codec {args.codec}, "
+          f"{args.run_mode}; logs in {workdir}", flush=True)
+    t0 = time.perf_counter()
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        observer = _supervise(args, group, observer_cfg, workdir)
+    except (ChildFailed, TimeoutError) as e:
+        print(f"sparc demo failed: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        print("sparc demo interrupted; every child stopped", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    _finish(args, workdir, observer, time.perf_counter() - t0, server_opts)
+    return 0
+
+
+def _finish(args, workdir: pathlib.Path, observer, wall: float, server_opts: dict) -> None:
+    """The table; the recording and the JSON file when asked for."""
+    report = _report(args, workdir, observer, wall)
+    print(demo_report.format_table(report["summary"], report["title"]), flush=True)
+    if args.rerun is not None:
+        from sparc_stream import demo_rerun
+
+        # The children read KEY=VALUE as YAML scalars; the recording's decoders must too.
+        options = {k: yaml.safe_load(v) for k, v in server_opts.items()}
+        report["rerun"] = demo_rerun.write(args.rerun, observer, report, workdir, args.codec,
+                                           options, args.codec_weights)
+        print(f"rerun recording: {report['rerun']['path']} ({report['rerun']['bits']})")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=1) + "\n")
+        print(f"wrote {args.json}")
+
+
+def _report(args, workdir: pathlib.Path, observer, wall: float) -> dict[str, Any]:
+    sim = json.loads((workdir / "sim.json").read_text())
+    cameras = tuple(observer.cameras or sim.get("cameras", ()))
+    summary = demo_report.summarize(sim, cameras, args.image_size, args.image_size)
+    info = observer.codec_info()
+    seeds = summary["seeds"]
+    mode = (f"realtime {args.control_freq:g} Hz" if args.run_mode == "realtime"
+            else args.run_mode)
+    title = (f"sparc demo: {args.task}, {summary['episodes']} episodes (seeds "
+             f"{seeds[0]}-{seeds[-1]}), {mode}, codec {info.get('codec', args.codec)} "
+             f"model {info.get('model') or '-'} weights {info.get('weights_hash', '')[:12] or '-'}"
+             f", {len(cameras)} cameras {args.image_size}x{args.image_size}, {wall:.0f} s")
+    return {"title": title, "summary": summary, "codec": {**info, "name": args.codec,
+            "options": args.codec_option}, "wall_s": round(wall, 1), "workdir": str(workdir),
+            "telemetry": observer.telemetry(), "argv": sys.argv,
+            "sim": {k: v for k, v in sim.items() if k != "observations"}}
+
+
+def run(args) -> int:
+    try:
+        return run_demo(args)
+    except ConfigError as e:
+        log.error("demo: %s", e)
+        return 2
+

@@ -1,0 +1,174 @@
+"""`sparc demo`: process supervision (fast) and the whole demo with the shipped weights (slow)."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from sparc_stream import demo, demo_report
+from sparc_stream.config import ConfigError
+from sparc_stream.procs import Child, ChildFailed, Group
+
+ROOT = pathlib.Path(__file__).parents[2]
+SHIPPED_POLICY = ROOT / "server" / "zoo" / "default_policy.safetensors"
+
+
+def py(code: str) -> list[str]:
+    return [sys.executable, "-c", code]
+
+
+def gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def test_a_child_that_dies_fails_the_group_with_its_log_and_the_others_stop(tmp_path):
+    group = Group([Child("server", py("import time; time.sleep(60)"), tmp_path / "s.log"),
+                   Child("edge", py("print('edge: bad weights, giving up'); raise SystemExit(3)"),
+                         tmp_path / "e.log"),
+                   Child("sim", py("import time; time.sleep(60)"), tmp_path / "m.log")])
+    group.start()
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(ChildFailed, match="edge exited with code 3") as err:
+            group.wait_for("sim", timeout=20)
+    finally:
+        codes = group.stop(timeout=5)
+    assert "edge: bad weights, giving up" in str(err.value)
+    assert codes["server"] == codes["sim"] == -15  # stopped by SIGTERM, not left behind
+    assert all(gone(c.pid) for c in group.children)
+    assert time.monotonic() - t0 < 15
+
+
+def test_stop_sends_one_sigterm_and_waits_for_a_clean_exit(tmp_path):
+    # A handler that counts: a daemon takes a second SIGTERM as "stop now".
+    code = ("import signal, sys, time\n"
+            "n = []\n"
+            "signal.signal(signal.SIGTERM, lambda *a: n.append(1))\n"
+            "print('up', flush=True)\n"
+            "while not n: time.sleep(0.01)\n"
+            "time.sleep(0.5)\n"
+            "print('sigterms', len(n), flush=True)\n")
+    group = Group([Child(f"c{i}", py(code), tmp_path / f"c{i}.log") for i in range(2)])
+    group.start()
+    deadline = time.monotonic() + 10
+    while not all("up" in c.tail() for c in group.children) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert group.stop(timeout=10) == {"c1": 0, "c0": 0}
+    assert all("sigterms 1" in c.tail() for c in group.children)
+
+
+def test_a_child_that_ignores_sigterm_is_killed(tmp_path):
+    code = "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print('up', flush=True); time.sleep(60)"  # noqa: E501
+    child = Child("stubborn", py(code), tmp_path / "x.log")
+    child.start()
+    deadline = time.monotonic() + 10
+    while "up" not in child.tail() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert child.stop(timeout=0.5) == -9
+    assert gone(child.pid)
+
+
+def test_demo_fails_with_the_log_of_the_child_that_died(tmp_path):
+    # The edge refuses an unknown codec at once (the server would take seconds to import
+    # torch first); the demo must stop the sim and the server and show the edge's log.
+    t0 = time.monotonic()
+    out = subprocess.run(
+        [sys.executable, "-m", "sparc_stream.cli", "demo", "--episodes", "1", "--workdir",
+         str(tmp_path), "--codec", "no_such_codec"],
+        capture_output=True, text=True, timeout=120)
+    assert out.returncode == demo.EXIT_FAILED, out.stderr[-2000:]
+    assert "edge exited with code 2" in out.stderr
+    assert "unknown codec 'no_such_codec'" in out.stderr  # the child's own log line
+    for name in ("sim", "edge", "server"):
+        assert (tmp_path / f"{name}.log").exists()
+    assert time.monotonic() - t0 < 60
+
+
+def test_ctrl_c_stops_the_demo_and_every_child(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sparc_stream.cli", "demo", "--episodes", "1", "--workdir",
+         str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not all(
+            (tmp_path / f"{n}.log").exists() for n in ("sim", "edge", "server")):
+        time.sleep(0.1)
+    time.sleep(1.0)  # the children are importing their libraries now
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == demo.EXIT_INTERRUPTED, err[-2000:]
+    pids = [int(m) for m in re.findall(r"started \w+ \(pid (\d+)\)", err)]
+    assert len(pids) == 3 and all(gone(pid) for pid in pids)
+    assert "every child stopped" in err
+
+
+def test_demo_transport_matches_the_shipped_peer_config():
+    shipped = zenoh.Config.from_file(str(ROOT / "deploy" / "zenoh" / "peer.json5"))
+    ours = zenoh.Config.from_json5(json.dumps({"transport": demo.TRANSPORT}))
+    for key in ("transport/link/tx/queue", "transport/shared_memory/enabled"):
+        assert json.loads(shipped.get_json(key)) == json.loads(ours.get_json(key))
+
+
+def test_codec_options_go_to_the_side_that_takes_them():
+    assert demo.split_codec_options("jpeg", {"quality": "50"}) == ({"quality": "50"}, {})
+    with pytest.raises(ConfigError, match="takes no option"):
+        demo.split_codec_options("jpeg", {"qualty": "50"})
+
+
+def test_summary_adds_up_the_cameras():
+    cams = ("a", "b")
+    rec = {"seq": 1, "capture_ms": 10.0, "e2e_ms": 100.0, "obs_bytes": 200, "raw_bytes": 9,
+           "server": {"encode_ms.a": 5.0, "encode_ms.b": 7.0, "decode_ms.a": 1.0,
+                      "decode_ms.b": 2.0, "network_ms.a": 0.5, "network_ms.b": 1.5,
+                      "policy_ms": 30.0, "latent_bytes.a": 64, "latent_bytes.b": 128,
+                      "wire_bytes.a": 300, "wire_bytes.b": 400, "payload_bytes.a": 70,
+                      "payload_bytes.b": 130}}
+    sim = {"observations": [rec], "episodes": [
+        {"seed": 42, "success": True, "steps": 50, "stalls": 3, "timeouts": 0,
+         "observations": 1}]}
+    s = demo_report.summarize(sim, cams, 32, 32)
+    lat = s["latency_ms"]
+    assert lat["encode"]["p50"] == 12.0 and lat["decode"]["p50"] == 3.0
+    assert lat["network"]["p50"] == 1.0 and lat["policy"]["p50"] == 30.0
+    assert s["bpp"]["mean"] == pytest.approx((64 + 128) * 8 / (32 * 32) / 2)
+    assert s["wire_bytes_per_obs"]["mean"] == 900 and s["success_rate"] == 1.0
+    table = demo_report.format_table(s, "t")
+    assert "end-to-end" in table and "1/1" in table
+
+
+def test_entropy_table_follows_the_gaussian():
+    from sparc_stream.demo_rerun import entropy_table
+
+    h = entropy_table(np.array([0.11, 1.0, 20.0]), tail=255)
+    assert h[0] < 1e-3  # a sure symbol costs nothing
+    assert h[2] == pytest.approx(np.log2(20.0 * np.sqrt(2 * np.pi * np.e)), abs=0.01)
+    assert h[0] < h[1] < h[2]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not SHIPPED_POLICY.exists(), reason="no shipped policy in server/zoo")
+def test_the_demo_runs_end_to_end_with_the_shipped_weights(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "sparc_stream.cli", "demo", "--episodes", "1", "--workdir",
+         str(tmp_path), "--json", str(tmp_path / "demo.json"), "--rerun",
+         str(tmp_path / "demo.rrd")], capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    report = json.loads((tmp_path / "demo.json").read_text())
+    s = report["summary"]
+    assert s["episodes"] == 1 and s["chunks"] > 0 and s["bpp"]["mean"] > 0
+    assert all(s["latency_ms"][stage]["n"] > 0 for stage in demo_report.STAGES)
+    assert "end-to-end" in out.stdout
+    assert report["rerun"]["frames_decoded"] > 0 and (tmp_path / "demo.rrd").stat().st_size

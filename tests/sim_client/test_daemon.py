@@ -1,0 +1,192 @@
+"""`sparc sim` against a scripted responder over real Zenoh on 127.0.0.1 (the sim is real)."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+
+from sparc_stream import keys, session, wire
+from sparc_stream.config import ConfigError
+from sparc_stream.daemon_config import SimConfig
+from sparc_stream.session import ZenohConfig, open_session
+from sparc_stream.telemetry import Metrics
+
+ROBOT = "robot0"
+SIZE = 32
+
+
+PEER_CONFIG = pathlib.Path(__file__).parents[2] / "deploy" / "zenoh" / "peer.json5"
+
+
+def local(**kw) -> ZenohConfig:
+    # The shipped peer config: its deeper transmit queues keep a loaded CPU from dropping
+    # one camera's raw frame out of a burst of three (Zenoh's default waits 1 ms).
+    return ZenohConfig(mode="peer", multicast_scouting=False, gossip_scouting=False,
+                       scouting_delay_ms=0, zenoh_config=PEER_CONFIG, **kw)
+
+
+class RecordingEnv:
+    """The real env, with every executed action kept (a stub at the edge, not a fake sim)."""
+
+    def __init__(self, env):
+        self._env = env
+        self.actions: list[np.ndarray] = []
+
+    def step(self, action):
+        self.actions.append(np.array(action, np.float32))
+        return self._env.step(action)
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+
+class Responder:
+    """A scripted server: answers each complete observation (obs + every raw frame) with a
+    chunk whose row i is ``[i / 100, 0, ..., 0, +1]``; ignores the first ``ignore`` ones."""
+
+    def __init__(self, zs, chunk: int, ignore: int = 0):
+        self.chunk, self.ignore = chunk, ignore
+        self.metrics = Metrics("responder")
+        self.obs: list[wire.Obs] = []
+        self.raw: dict[int, dict[str, wire.RawFrame]] = {}
+        self._answered: set[int] = set()
+        self._lock = threading.Lock()
+        self._pub = session.MessagePublisher(zs, keys.actions(ROBOT), self.metrics)
+        self._subs = [session.subscribe(zs, keys.obs(ROBOT), self._on, self.metrics),
+                      session.subscribe(zs, keys.all_raw(ROBOT), self._on, self.metrics)]
+        self._tokens = [session.declare_alive(zs, ROBOT, r) for r in ("edge", "server")]
+
+    def _on(self, msg, key) -> None:
+        with self._lock:
+            if isinstance(msg, wire.RawFrame):
+                self.raw.setdefault(msg.seq, {})[msg.camera] = msg
+            else:
+                self.obs.append(msg)
+            done = [o for o in self.obs if len(self.raw.get(o.seq, {})) == len(o.cameras)
+                    and o.seq not in self._answered]
+            self._answered.update(o.seq for o in done)
+            skip = {o.seq for o in done[:self.ignore]}
+            self.ignore = max(0, self.ignore - len(done))
+        for o in done:
+            if o.seq in skip:
+                continue
+            actions = np.zeros((self.chunk, 7), np.float32)
+            actions[:, 0] = np.arange(self.chunk) / 100
+            actions[:, 1], actions[:, -1] = 0.5, 1.0
+            self._pub.put(wire.Actions(robot=ROBOT, obs_seq=o.seq, actions=actions,
+                                       timings={"policy_ms": 1.0}, server_id="scripted"))
+
+    def close(self) -> None:
+        for t in self._tokens:
+            t.undeclare()
+        for s in self._subs:
+            s.undeclare()
+        self._pub.close()
+
+
+@pytest.fixture(scope="module")
+def env():
+    from sim_client.envs import make_env
+
+    e = make_env("lift", image_size=SIZE, seed=0)
+    yield e
+    e.close()
+
+
+def run_sim(env, tmp_path, chunk=None, ignore=0, **overrides):
+    from sim_client.daemon import main
+
+    ep = session.loopback()
+    cfg = SimConfig(image_height=SIZE, image_width=SIZE, seeds=(0,),
+                    results_json=str(tmp_path / "sim.json"), startup_timeout_s=10.0,
+                    zenoh=local(connect=(ep,)), **overrides)
+    rec = RecordingEnv(env)
+    with open_session(local(listen=(ep,))) as zs:
+        responder = Responder(zs, chunk, ignore) if chunk else None
+        try:
+            rc = main(cfg, env=rec)
+        finally:
+            if responder is not None:
+                responder.close()
+    report = json.loads((tmp_path / "sim.json").read_text())
+    return rc, report, rec.actions, responder
+
+
+@pytest.mark.sim
+def test_lockstep_executes_the_first_half_of_each_chunk_and_republishes_on_timeout(env,
+                                                                                    tmp_path):
+    rc, report, executed, responder = run_sim(
+        env, tmp_path, chunk=4, ignore=1, run_mode="lockstep", horizon=6,
+        lockstep_timeout_s=1.5, rerun=str(tmp_path / "sim.rrd"))
+    assert rc == 0
+    (ep,) = report["episodes"]
+    assert ep["steps"] == 6 and ep["stalls"] == 0
+    assert ep["timeouts"] == 1  # the ignored first observation was published again
+    assert ep["observations"] == 4 and ep["chunks"] == 3
+    # receding horizon: rows 0 and 1 of every chunk, in order (threshold 0.5 of 4)
+    assert [round(float(a[0]) * 100) for a in executed] == [0, 1] * 3
+    assert all(a[-1] == 1.0 for a in executed)
+    # what went on the wire: per observation one raw frame per camera, same seq as the obs
+    assert len(responder.obs) == 4 and len({o.seq for o in responder.obs}) == 4
+    for o in responder.obs:
+        frames = responder.raw[o.seq]
+        assert set(frames) == set(o.cameras) == set(SimConfig().cameras)
+        assert all(f.image.shape == (SIZE, SIZE, 3) for f in frames.values())
+        assert o.state.shape == (9,) and o.instruction and o.task == "lift"
+    assert [r["step"] for r in report["observations"]] == [0, 2, 4]
+    assert all(r["server"] == {"policy_ms": 1.0} for r in report["observations"])
+    assert report["telemetry"]["counters"]["lockstep_timeouts"] == 1
+    assert (tmp_path / "sim.rrd").stat().st_size > 4 * SIZE * SIZE * 3  # frames were recorded
+
+
+@pytest.mark.sim
+def test_realtime_without_a_server_stalls_holding_its_pose(env, tmp_path):
+    rc, report, executed, _ = run_sim(env, tmp_path, wait_for=(), horizon=10,
+                                      control_freq=50.0, obs_timeout_s=0.05)
+    assert rc == 0
+    (ep,) = report["episodes"]
+    assert ep["steps"] == 10 and ep["stalls"] == 10 and ep["stalls_before_first_chunk"] == 10
+    assert ep["chunks"] == 0 and ep["observations"] >= 2 and ep["timeouts"] >= 1
+    assert report["telemetry"]["counters"]["stalls"] == 10
+    hold = np.array([0, 0, 0, 0, 0, 0, -1], np.float32)  # arm still, gripper as it was
+    assert all(np.array_equal(a, hold) for a in executed)
+
+
+@pytest.mark.sim
+def test_realtime_queue_drops_the_steps_a_late_chunk_missed(env, tmp_path):
+    rc, report, executed, responder = run_sim(env, tmp_path, chunk=8, horizon=30, control_freq=20.0,
+                                      aggregation="latest_only", obs_timeout_s=5.0)
+    assert rc == 0
+    (ep,) = report["episodes"]
+    assert ep["chunks"] >= 2 and ep["stalls"] < ep["steps"] == 30
+    # every action a chunk held for a step already executed was dropped, no more, no less
+    assert ep["dropped_actions"] == sum(r["late_steps"] for r in report["observations"])
+    played = [a for a in executed if a[1] == 0.5]  # the responder's mark
+    assert len(played) == ep["steps"] - ep["stalls"]
+    assert all(0 <= round(float(a[0]) * 100) < 8 for a in played)
+
+
+@pytest.mark.sim
+def test_bad_task_is_a_config_error():
+    from sim_client.daemon import main
+
+    with pytest.raises(ConfigError, match="task='lifted'"):
+        main(SimConfig(task="lifted", zenoh=local()))
+
+
+def test_sim_help_lists_every_option():
+    import dataclasses
+
+    out = subprocess.run([sys.executable, "-m", "sparc_stream.cli", "sim", "--help"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    names = [f.name for f in dataclasses.fields(SimConfig) if f.name != "zenoh"]
+    names += [f.name for f in dataclasses.fields(ZenohConfig)]
+    for name in names:
+        assert "--" + name.replace("_", "-") in out.stdout, name
