@@ -46,11 +46,11 @@ import numpy as np
 from codec.api import CodecError, StreamEncoder
 from edge.encoders import make_encoders
 from edge.pairing import Job, Pairer
-from sparc_stream.runtime import Supervisor, handle_signals, reject, set_torch_threads
 from edge.sources import OpenCVSource, SourceError
 from sparc_stream import keys, session, wire
 from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_from_args
 from sparc_stream.daemon_config import EdgeConfig
+from sparc_stream.runtime import Supervisor, handle_signals, reject, set_torch_threads
 from sparc_stream.session import MessagePublisher, SessionError
 from sparc_stream.telemetry import Metrics
 from sparc_stream.types import STATE_DIM

@@ -52,11 +52,11 @@ from codec.api import (
 from server.assembler import Arrival, Assembler, Complete
 from server.decoders import make_decoders
 from server.policy.base import Policy, PolicyError
-from sparc_stream.runtime import Supervisor, handle_signals, reject, set_torch_threads
 from server.serving import LatestSlot, check_cameras, load_serving_policy
 from sparc_stream import keys, session, wire
 from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_from_args
 from sparc_stream.daemon_config import ServerConfig
+from sparc_stream.runtime import Supervisor, handle_signals, reject, set_torch_threads
 from sparc_stream.session import MessagePublisher, SessionError
 from sparc_stream.telemetry import Metrics
 from sparc_stream.types import STATE_DIM, Observation

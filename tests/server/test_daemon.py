@@ -22,11 +22,11 @@ from server.daemon import ServerDaemon, main
 from server.decoders import make_decoders
 from server.policy.checkpoint import save_policy
 from server.policy.flow import FlowPolicy
-from sparc_stream.runtime import Supervisor
 from server.serving import DEFAULT_POLICY, load_serving_policy
 from sparc_stream import cli, keys, session, wire
 from sparc_stream.config import ConfigError
 from sparc_stream.daemon_config import ServerConfig
+from sparc_stream.runtime import Supervisor
 from sparc_stream.session import MessagePublisher, ZenohConfig
 from sparc_stream.telemetry import Metrics
 
