@@ -242,8 +242,16 @@ class GaussianConditional(nn.Module):
         idx = (scales.unsqueeze(-1) > table).sum(-1)
         return idx.to(torch.int16).numpy()
 
-    def symbols(self, y: torch.Tensor, means: torch.Tensor) -> np.ndarray:
-        return torch.round(y - means).clamp(-self.tail, self.tail).to(torch.int64).numpy()
+    def symbols(self, y: torch.Tensor | np.ndarray,
+                means: torch.Tensor | np.ndarray) -> np.ndarray:
+        """round(y - mu) clamped to the coder's range, in numpy (half to even, as torch).
+
+        numpy, not torch: right after the single-threaded coding-state pass a torch op
+        would pay for waking torch's thread pool inside the entropy-coding stage.
+        """
+        y, means = (v.detach().numpy() if torch.is_tensor(v) else v for v in (y, means))
+        s = np.rint(y - means)
+        return np.clip(s, -self.tail, self.tail).astype(np.int64)
 
     def _require(self) -> None:
         if not self._ready:

@@ -124,8 +124,10 @@ class SparcEncoder(_Learned, StreamEncoder):
         t4 = time.perf_counter()
         gc = self.model.backbone.gaussian_conditional
         keep = cs.mask.reshape(-1)
-        symbols = gc.symbols(y, cs.means).reshape(-1)
-        y_bytes = gc.compress(symbols[keep], cs.indexes.reshape(-1)[keep])
+        # Only the unmasked entries are quantized and coded: the stage's cost follows them.
+        y_kept = y.numpy().reshape(-1)[keep]
+        mu_kept = cs.means.numpy().reshape(-1)[keep]
+        y_bytes = gc.compress(gc.symbols(y_kept, mu_kept), cs.indexes.reshape(-1)[keep])
         t5 = time.perf_counter()
         self.memory.push(cs.u)
         flags = 1 if self.model.selector is not None else 0
