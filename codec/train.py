@@ -28,6 +28,7 @@ from codec.models import bpp
 from codec.sparc import SPARC, SparcConfig
 from codec.zoo import save as save_zoo
 from codec.zoo import weights_hash
+from sparc_stream.config import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -56,9 +57,9 @@ class BackboneTrainConfig:
             raise ValueError("--data: give at least one HDF5 demo file")
         for name in ("steps", "batch", "N", "M", "frame_stride"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"--{name} must be positive, got {getattr(self, name)}")
+                raise ConfigError(f"--{name} must be positive, got {getattr(self, name)}")
         if self.lmbda <= 0:
-            raise ValueError(f"--lmbda must be positive, got {self.lmbda}")
+            raise ConfigError(f"--lmbda must be positive, got {self.lmbda}")
 
 
 def load_frames(paths: list[str], stride: int) -> np.ndarray:

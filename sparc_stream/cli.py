@@ -12,6 +12,8 @@ import importlib
 import logging
 import sys
 
+from sparc_stream.config import ConfigError
+
 # name -> (module, one-line help). Nested names ("train policy") become sub-subcommands.
 COMMANDS: dict[str, tuple[str, str]] = {
     "compress": ("codec.cli_compress", "compress one image to a file with any codec"),
@@ -77,7 +79,11 @@ def main(argv: list[str] | None = None) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     module = importlib.import_module(args._module)
-    return int(module.run(args) or 0)
+    try:
+        return int(module.run(args) or 0)
+    except ConfigError as e:  # a bad option or config file: say which, no traceback
+        print(f"sparc {args.command}: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

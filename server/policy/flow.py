@@ -57,8 +57,9 @@ class FlowPolicyConfig:
     ff_mult: int = 4
     dropout: float = 0.0
     cnn_channels: tuple[int, ...] = (16, 32, 64, 128)
-    cnn_strides: tuple[int, ...] = (2, 2, 2, 2)
-    pool: int = 2  # tokens per camera = pool²
+    cnn_strides: tuple[int, ...] = (2, 2, 2, 1)  # 64² -> 8x8 feature maps
+    pool: int = 2  # average-pooled tokens per camera = pool²
+    keypoints: int = 32  # spatial-softmax keypoints per camera (one extra token; 0: none)
     vocab: tuple[str, ...] = (PAD, UNK)
     max_instruction_tokens: int = 12
     flow_steps: int = 10  # Euler steps at inference
@@ -113,7 +114,7 @@ class FlowPolicy(nn.Module, Policy):
         self.action_norm = Normalizer(config.action_dim)
 
         self.camera_encoder = CameraEncoder(config.cnn_channels, config.cnn_strides,
-                                            config.pool, d)
+                                            config.pool, d, config.keypoints)
         n_patch = self.camera_encoder.tokens
         self.camera_emb = nn.Parameter(torch.randn(len(config.cameras), d) * 0.02)
         self.patch_pos = nn.Parameter(torch.randn(n_patch, d) * 0.02)

@@ -47,11 +47,34 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | No
     return F.grid_sample(padded, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
+class SpatialSoftmax(nn.Module):
+    """Expected image coordinates of ``k`` learned keypoint maps (Levine et al. 2016).
+
+    Average pooling keeps *what* is in view but blurs *where*; the soft-argmax
+    keeps object positions to sub-cell precision, which grasping needs.
+    """
+
+    def __init__(self, channels: int, k: int):
+        super().__init__()
+        self.keypoints = nn.Conv2d(channels, k, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, C, h, w) -> (N, 2k) coordinates in [-1, 1]."""
+        n, _, h, w = x.shape
+        attn = self.keypoints(x).flatten(2).softmax(dim=-1)  # (N, k, h*w)
+        ys = torch.linspace(-1.0, 1.0, h, device=x.device, dtype=x.dtype)
+        xs = torch.linspace(-1.0, 1.0, w, device=x.device, dtype=x.dtype)
+        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+        coords = torch.stack([grid_x.flatten(), grid_y.flatten()], dim=-1)  # (h*w, 2)
+        return (attn @ coords).flatten(1)
+
+
 class CameraEncoder(nn.Module):
-    """Small strided CNN shared by all cameras, pooled to ``pool x pool`` tokens."""
+    """Small strided CNN shared by all cameras: ``pool x pool`` average-pooled feature
+    tokens, plus one token of ``keypoints`` soft-argmax coordinates when asked."""
 
     def __init__(self, channels: tuple[int, ...], strides: tuple[int, ...], pool: int,
-                 d_model: int):
+                 d_model: int, keypoints: int = 0):
         super().__init__()
         if len(channels) != len(strides):
             raise ValueError(f"{len(channels)} conv widths but {len(strides)} strides")
@@ -64,13 +87,18 @@ class CameraEncoder(nn.Module):
         self.net = nn.Sequential(*layers)
         self.pool = nn.AdaptiveAvgPool2d(pool)
         self.proj = nn.Linear(c_in, d_model)
-        self.tokens = pool * pool
+        self.softmax = SpatialSoftmax(c_in, keypoints) if keypoints > 0 else None
+        self.keypoint_proj = nn.Linear(2 * keypoints, d_model) if keypoints > 0 else None
+        self.tokens = pool * pool + (1 if keypoints > 0 else 0)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """(N, 3, h, w) in [0, 1] -> (N, pool*pool, d_model)."""
+        """(N, 3, h, w) in [0, 1] -> (N, tokens, d_model)."""
         x = self.net(images * 2.0 - 1.0)
-        x = self.pool(x).flatten(2).transpose(1, 2)
-        return self.proj(x)
+        tokens = self.proj(self.pool(x).flatten(2).transpose(1, 2))
+        if self.softmax is None:
+            return tokens
+        keypoints = self.keypoint_proj(self.softmax(x))[:, None, :]
+        return torch.cat([tokens, keypoints], dim=1)
 
 
 class TimeEmbedding(nn.Module):

@@ -56,6 +56,8 @@ class TrainConfig:
     keep: int = field(default=2, metadata={"help": "checkpoints kept (older ones deleted; 0: all)"})
     log_every: int = field(default=50, metadata={"help": "steps between log lines"})
     resume: bool = field(default=False, metadata={"help": "continue from the latest checkpoint"})
+    balance_tasks: bool = field(default=True, metadata={
+        "help": "draw every task equally often (else every frame: long tasks dominate)"})
     max_demos: int = field(default=0, metadata={"help": "demos read per file (0: all)"})
     # Defaults are the shipped policy's: sized so a CPU run reaches a few thousand steps
     # in an hour on a shared 2-core machine (see server/zoo/default_policy.json).
@@ -68,9 +70,11 @@ class TrainConfig:
     shift_pad: int = field(default=4, metadata={"help": "random-shift augmentation pixels"})
     cnn_channels: tuple[int, ...] = field(default=(16, 32, 64, 128), metadata={
         "help": "conv widths of the camera CNN"})
-    cnn_strides: tuple[int, ...] = field(default=(2, 2, 2, 2), metadata={
+    cnn_strides: tuple[int, ...] = field(default=(2, 2, 2, 1), metadata={
         "help": "conv strides of the camera CNN (one per width)"})
     pool: int = field(default=2, metadata={"help": "CNN output pooled to pool x pool tokens"})
+    keypoints: int = field(default=32, metadata={
+        "help": "spatial-softmax keypoints per camera, as one more token (0: none)"})
 
     def validate(self) -> None:
         for name in ("steps", "batch", "checkpoint_every", "log_every"):
@@ -89,7 +93,7 @@ class TrainConfig:
             chunk_size=self.chunk_size, d_model=self.d_model, n_layers=self.n_layers,
             n_heads=self.n_heads, flow_steps=self.flow_steps, shift_pad=self.shift_pad,
             cnn_channels=tuple(self.cnn_channels), cnn_strides=tuple(self.cnn_strides),
-            pool=self.pool, vocab=vocab,
+            pool=self.pool, keypoints=self.keypoints, vocab=vocab,
         )
 
 
@@ -100,6 +104,18 @@ def lr_at(cfg: TrainConfig, step: int) -> float:
     progress = min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))
     return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(
         math.pi * progress)))
+
+
+def frame_weights(data: ChunkData) -> np.ndarray:
+    """Sampling probability per frame such that each task gets the same share.
+
+    Lift demos are ~40 steps and PickPlaceCan ~140: drawn by frame, Lift would get a
+    sixth of the batches although it has as many demonstrations as the others.
+    """
+    task_of_frame = np.asarray(data.tasks)[data.episode]
+    _, inverse, counts = np.unique(task_of_frame, return_inverse=True, return_counts=True)
+    w = 1.0 / counts[inverse]
+    return w / w.sum()
 
 
 def _optimizer(policy: FlowPolicy, cfg: TrainConfig) -> torch.optim.AdamW:
@@ -150,6 +166,7 @@ class Trainer:
             self.opt = _optimizer(self.policy, cfg)
             self.ema = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
         self.instruction_ids = self.policy.tokenizer(data.instructions)
+        self.frame_weights = frame_weights(data) if cfg.balance_tasks else None
 
     def _resume(self, path: pathlib.Path) -> None:
         from safetensors.torch import load_file
@@ -169,6 +186,11 @@ class Trainer:
         if train.get("total_steps") != self.cfg.steps:
             log.warning("resuming a run planned for %s steps with --steps %s: the LR "
                         "schedule changes from here", train.get("total_steps"), self.cfg.steps)
+        asked = self.cfg.policy_config(self.policy.config.vocab, self.policy.cameras,
+                                       self.policy.image_size)
+        if asked != self.policy.config:
+            log.warning("resuming: the architecture comes from the checkpoint (%s); model "
+                        "flags given now are ignored", self.policy.config)
         unknown = sorted({w for w in self.data.instructions} - set(record.get(
             "data", {}).get("instructions", self.data.instructions)))
         if unknown:
@@ -180,7 +202,10 @@ class Trainer:
         cfg = self.cfg
         rng = np.random.default_rng([cfg.seed, step])
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        index = rng.integers(0, len(self.data), size=cfg.batch)
+        if self.frame_weights is None:
+            index = rng.integers(0, len(self.data), size=cfg.batch)
+        else:
+            index = rng.choice(len(self.data), size=cfg.batch, p=self.frame_weights)
         batch = make_batch(self.data, index, self.policy.chunk_size, self.instruction_ids)
         for g in self.opt.param_groups:
             g["lr"] = lr_at(cfg, step)

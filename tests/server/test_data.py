@@ -51,3 +51,16 @@ def test_tokenizer_maps_unknown_words_and_pads():
     ids = tok(["Pick up the BANANA"])[0].tolist()
     assert ids[:4] == [tok.vocab.index("pick"), tok.vocab.index("up"), tok.vocab.index("the"), 1]
     assert ids[4:] == [0, 0]
+
+
+def test_balanced_sampling_gives_each_task_the_same_share():
+    from server.policy.trainer import frame_weights
+
+    short = synthetic_demos(n_per_task=1, length=5)[:1]  # lift: 5 frames
+    long = synthetic_demos(n_per_task=2, length=30)[2:]  # stack: 2 x 30 frames
+    data = build_chunk_data(short + long, CAMERAS, 16)
+    w = frame_weights(data)
+    tasks = np.asarray(data.tasks)[data.episode]
+    assert w.sum() == pytest.approx(1.0)
+    assert w[tasks == "lift"].sum() == pytest.approx(0.5)
+    assert w[tasks == "stack"].sum() == pytest.approx(0.5)

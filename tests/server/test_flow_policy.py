@@ -161,3 +161,27 @@ def test_trailing_padding_does_not_change_the_loss(policy):
     assert longest < ids.shape[1]  # the batch really carries padding
     data["instruction_ids"] = ids[:, :longest]
     assert torch.allclose(policy.action_loss(data, generator=g.manual_seed(0)), padded)
+
+
+def test_spatial_softmax_finds_a_bright_spot():
+    from server.policy.modules import SpatialSoftmax
+
+    layer = SpatialSoftmax(channels=1, k=1)
+    with torch.no_grad():
+        layer.keypoints.weight.fill_(1.0)
+        layer.keypoints.bias.zero_()
+    x = torch.zeros(1, 1, 9, 9)
+    x[0, 0, 2, 6] = 50.0  # row 2 (y), column 6 (x): a near-one-hot softmax
+    xy = layer(x)[0]
+    assert xy.tolist() == pytest.approx([(6 / 8) * 2 - 1, (2 / 8) * 2 - 1], abs=1e-3)
+
+
+def test_keypoint_tokens_join_the_prefix_and_pass_gradients():
+    torch.manual_seed(0)
+    policy = FlowPolicy(tiny_config(keypoints=4))
+    assert policy.camera_encoder.tokens == 2 * 2 + 1
+    data = batch(policy)
+    data["images"].requires_grad_(True)
+    policy.action_loss(data).backward()
+    assert policy.camera_encoder.softmax.keypoints.weight.grad.abs().sum() > 0
+    assert data["images"].grad.abs().sum() > 0

@@ -150,3 +150,11 @@ class Required:
 def test_missing_required_option():
     with pytest.raises(ConfigError, match="missing required options"):
         dataclass_from_dict(Required, {})
+
+
+def test_the_cli_reports_a_bad_option_without_a_traceback(capsys):
+    from sparc_stream.cli import main
+
+    assert main(["experts", "--episodes", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "error" in err and "Traceback" not in err
