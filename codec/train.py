@@ -54,7 +54,7 @@ class BackboneTrainConfig:
 
     def validate(self) -> None:
         if not self.data:
-            raise ValueError("--data: give at least one HDF5 demo file")
+            raise ConfigError("--data: give at least one HDF5 demo file")
         for name in ("steps", "batch", "N", "M", "frame_stride"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"--{name} must be positive, got {getattr(self, name)}")
