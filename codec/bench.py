@@ -180,15 +180,16 @@ def plot(result: dict, path: pathlib.Path) -> None:
     stages = [f"enc.{s}" for s in ENC_STAGES] + [f"dec.{s}" for s in DEC_STAGES]
     labels = [f"{r['codec']}\n{r['size']}²" + ("" if r["mask_ratio"] is None
                                                else f" r={r['mask_ratio']}") for r in rows]
-    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(rows)), 4.5))
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(rows)) + 2, 4.5))
     bottom = np.zeros(len(rows))
-    for st in stages:
+    colors = plt.get_cmap("tab20").colors  # 11 stages: tab10 would repeat a colour
+    for st, color in zip(stages, colors, strict=False):
         vals = np.array([r[st] for r in rows])
-        ax.bar(labels, vals, bottom=bottom, label=st.replace("_ms", ""))
+        ax.bar(labels, vals, bottom=bottom, label=st.replace("_ms", ""), color=color)
         bottom += vals
     ax.set_ylabel("median latency per frame (ms)")
     ax.set_title(f"codec latency by component — {result['model']}")
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))  # off the bars
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
