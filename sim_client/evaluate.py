@@ -9,7 +9,8 @@ cameras) -> optionally pass every frame through a codec stream per camera ->
 infer a chunk -> execute its first ``--execute`` actions (receding horizon),
 stopping at the first successful step or at the task's horizon. Success rates
 come with Wilson 95 % intervals; with a codec the mean bpp of the frames the
-policy saw is reported beside them.
+policy saw (latent bytes, as `sparc demo` counts them) and their mean payload
+bytes are reported beside them.
 """
 
 from __future__ import annotations
@@ -33,7 +34,9 @@ from sparc_stream.types import Observation
 
 log = logging.getLogger(__name__)
 
-DEFAULT_POLICY = "server/zoo/default_policy.safetensors"
+# The shipped policy, found beside this package (checkout or install), not from the cwd.
+DEFAULT_POLICY = str(pathlib.Path(__file__).resolve().parent.parent / "server" / "zoo"
+                     / "default_policy.safetensors")
 
 
 class EvalError(ValueError):
@@ -95,7 +98,10 @@ class CodecStreams:
         self.name, self.options = name, options
         self.encoders = {c: make_encoder(name, **_accepted(enc_cls, options, c)) for c in cameras}
         self.decoders = {c: make_decoder(name, **_accepted(dec_cls, options, c)) for c in cameras}
-        self.bits: list[float] = []  # bpp of each frame, all cameras
+        # Per frame, all cameras: bpp of y + z alone (the paper's figure, as `sparc demo`
+        # reports it) and the whole payload (headers included).
+        self.bits: list[float] = []
+        self.payload_bytes: list[int] = []
 
     def reset(self) -> None:
         """A new episode is a new stream: the first frame decodes on its own."""
@@ -110,7 +116,8 @@ class CodecStreams:
             frame = self.encoders[cam].encode(image, observation.state)
             images[cam] = self.decoders[cam].decode(frame, observation.state)
             h, w = image.shape[:2]
-            self.bits.append(8.0 * len(frame.payload) / (h * w))
+            self.bits.append(8.0 * frame.latent_bytes / (h * w))
+            self.payload_bytes.append(len(frame.payload))
         return Observation(images=images, state=observation.state,
                            instruction=observation.instruction, seq=observation.seq,
                            task=observation.task)
@@ -156,7 +163,7 @@ def evaluate_task(task: str, policy, cfg: argparse.Namespace,
     t0 = time.perf_counter()
     episodes: list[Episode] = []
     if streams is not None:
-        streams.bits = []
+        streams.bits, streams.payload_bytes = [], []
     try:
         max_steps = cfg.max_steps or env.horizon
         bar = tqdm(range(cfg.episodes), desc=f"eval {task}", unit="ep", file=sys.stderr)
@@ -180,6 +187,8 @@ def evaluate_task(task: str, policy, cfg: argparse.Namespace,
     }
     if streams is not None:
         result["mean_bpp"] = float(np.mean(streams.bits)) if streams.bits else None
+        result["mean_payload_bytes"] = (float(np.mean(streams.payload_bytes))
+                                        if streams.payload_bytes else None)
         result["frames_coded"] = len(streams.bits)
     return result
 

@@ -74,6 +74,8 @@ def test_one_short_episode_through_a_codec(tmp_path):
     # One observation, three cameras, each a real JPEG of a 128x128 frame.
     assert lift["frames_coded"] == 3
     assert 0.0 < lift["mean_bpp"] < 24.0
+    # JPEG's latent is its whole payload; a learned codec's bpp leaves its header out.
+    assert lift["mean_payload_bytes"] == lift["mean_bpp"] * 128 * 128 / 8
     assert report["weights_hash"] == policy.weights_hash
 
 
