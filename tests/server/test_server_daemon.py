@@ -8,6 +8,7 @@ listens to the refresh requests and actions the server sends back.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import threading
 import time
@@ -308,13 +309,26 @@ def test_the_policy_runs_on_the_newest_observation_only(rig_factory):
 # ------------------------------------------------------------------ start-up and CLI
 
 
-def test_without_the_shipped_policy_the_server_names_the_missing_file(caplog):
+def test_without_the_shipped_policy_the_server_names_the_missing_file(caplog, tmp_path,
+                                                                      monkeypatch):
     caplog.set_level(logging.ERROR)
-    if DEFAULT_POLICY.exists():
-        pytest.skip("the default policy is shipped")
+    missing = tmp_path / "zoo" / "default_policy.safetensors"
+    monkeypatch.setattr("server.serving.DEFAULT_POLICY", missing)
     assert main(ServerConfig(codec="jpeg")) == 2
-    assert f"no policy weights at {DEFAULT_POLICY}" in caplog.text
+    assert f"no policy weights at {missing}" in caplog.text
     assert "sparc train policy" in caplog.text
+
+
+def test_the_shipped_policy_loads_and_matches_its_manifest():
+    if not DEFAULT_POLICY.exists():
+        pytest.fail(f"{DEFAULT_POLICY} is not shipped")
+    policy = load_serving_policy(ServerConfig())
+    manifest = json.loads(DEFAULT_POLICY.with_suffix(".json").read_text())
+    assert policy.weights_hash.startswith(manifest["weights_hash"][:12])
+    assert policy.cameras == tuple(manifest["config"]["cameras"])
+    reports = manifest["evaluation"]
+    assert reports and all(r["tasks"] for r in reports)
+    assert DEFAULT_POLICY.stat().st_size <= 20 * 2**20
 
 
 def test_a_policy_checkpoint_loads_with_inference_options(tmp_path):
