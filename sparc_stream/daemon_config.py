@@ -206,7 +206,11 @@ class SimConfig:
     chunk_size_threshold: float = _opt(0.5, "ask for the next chunk when the action queue "
                                        "falls to this fraction of a chunk (0..1); lockstep "
                                        "executes chunk * (1 - threshold) actions per chunk")
-    aggregation: str = _opt("weighted_average", "how overlapping chunks merge: "
+    # latest_only, not LeRobot's weighted_average: with the answer ~3.4 control steps late
+    # (CPU server), blending the stale plan into the fresh one cost Lift episodes
+    # (sparc demo, seeds 42-61, 20 Hz: latest_only 17/20 and 13/20 in two runs,
+    # weighted_average 12/20; an offline replay at a fixed 4-step delay: 7/8 vs 4/8).
+    aggregation: str = _opt("latest_only", "how overlapping chunks merge: "
                             + ", ".join(AGGREGATIONS), choices=AGGREGATIONS)
     run_mode: str = _opt("realtime", "realtime: wall clock at the control rate, an empty queue "
                          "is a stall; lockstep: the sim waits for the server (reproducible "

@@ -1,6 +1,7 @@
 """`sparc demo`: the sim, the edge and the server as three processes on loopback, one table.
 
-    sparc demo                                   # 5 Lift episodes, shipped policy and codec
+    sparc demo                                   # 20 Lift episodes, shipped policy and codec
+    sparc demo --run-mode realtime               # 20 Hz wall clock, async action chunking
     sparc demo --codec jpeg --codec-option quality=50 --episodes 10 --json runs/demo.json
     sparc demo --rerun runs/demo.rrd             # frames, decoded frames, bits, masks, latency
 
@@ -32,13 +33,14 @@ import yaml
 
 from sparc_stream import demo_capture, demo_report
 from sparc_stream.config import ConfigError
+from sparc_stream.daemon_config import AGGREGATIONS
 from sparc_stream.procs import Child, ChildFailed, Group
 from sparc_stream.session import TRANSPORT, ZenohConfig, loopback, open_session
 
 log = logging.getLogger(__name__)
 
 ROBOT = "robot0"
-DEFAULT_EPISODES = 5
+DEFAULT_EPISODES = 20  # under a minute lockstep on 2 CPU cores, and a useful Wilson interval
 DEFAULT_SEED = 42  # `sparc eval`'s default: episode i uses seed 42 + i
 EXIT_FAILED, EXIT_INTERRUPTED = 1, 130
 ROLES = ("server", "edge", "sim")  # start order; they stop in reverse
@@ -47,15 +49,22 @@ ROLES = ("server", "edge", "sim")  # start order; they stop in reverse
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="lift", help="task to run (lift, stack, pickplacecan)")
     p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
-                   help="episodes to run (default %(default)s: about two minutes on 2 CPU cores)")
+                   help="episodes to run (default %(default)s: under a minute lockstep, about two "
+                        "minutes realtime on 2 CPU cores)")
     p.add_argument("--seed", type=int, default=DEFAULT_SEED,
                    help="episode i uses seed SEED + i, as `sparc eval` does")
-    p.add_argument("--run-mode", choices=("realtime", "lockstep"), default="realtime",
-                   help="realtime: 20 Hz wall clock with the async action queue; lockstep: "
-                        "the sim waits for every chunk (what `sparc eval` measures)")
+    # Lockstep by default: on a CPU-only machine the answer comes ~3 control steps late at
+    # 20 Hz and the shipped policy, trained without latency, loses Lift episodes to it
+    # (13-17/20 realtime vs 20/20 lockstep on seeds 42-61, results/demo_*.json).
+    p.add_argument("--run-mode", choices=("realtime", "lockstep"), default="lockstep",
+                   help="lockstep: the sim waits for every chunk (reproduces `sparc eval`); "
+                        "realtime: 20 Hz wall clock with the async action queue")
     p.add_argument("--control-freq", type=float, default=20.0,
                    help="realtime: control steps per wall-clock second; below the env's 20 Hz "
                         "the sim runs in slow motion, for machines too slow to serve 20 Hz")
+    p.add_argument("--aggregation", default=None, choices=AGGREGATIONS,
+                   help="realtime: how overlapping chunks merge (default: the sim's, "
+                        "latest_only)")
     p.add_argument("--codec", default="hyperprior",
                    help="codec of every camera stream (any codec.registry name: hyperprior, "
                         "sparc, jpeg, webp, h264, raw, ...)")
@@ -136,6 +145,7 @@ def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib
                  *_zenoh(eps["edge"], [eps["observer"], eps["server"]], zconf)],
         "sim": [*base, "sim", *common, "--task", args.task, *size, "--seeds", *seeds,
                 "--run-mode", args.run_mode, "--control-freq", str(args.control_freq),
+                *(["--aggregation", args.aggregation] if args.aggregation else []),
                 "--results-json", str(workdir / "sim.json"),
                 "--startup-timeout-s", str(args.startup_timeout),
                 *(["--rerun", str(workdir / "sim.rrd")] if args.rerun else []),

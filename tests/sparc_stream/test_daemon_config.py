@@ -47,7 +47,7 @@ def test_defaults_are_valid_and_flags_parse(cls):
 
 def test_sim_defaults_follow_the_issue():
     cfg = SimConfig()
-    assert cfg.chunk_size_threshold == 0.5 and cfg.aggregation == "weighted_average"
+    assert cfg.chunk_size_threshold == 0.5 and cfg.aggregation == "latest_only"
     assert cfg.episode_seeds() == (0, 1, 2)
     assert dataclasses.replace(cfg, seeds=(5, 9)).episode_seeds() == (5, 9)
 
