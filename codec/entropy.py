@@ -22,7 +22,11 @@ from torch.nn import functional as F
 
 from codec.api import CodecError, CorruptPayload
 
-LIKELIHOOD_BOUND = 1e-9
+# The least probability constriction's 24-bit leaky models give a symbol in range: with
+# 1e-9 here an improbable symbol was estimated at 30 bits but coded in <= 24, and frames
+# far from the training data (PickPlaceCan's bins, codec trained on Lift) coded 5 % under
+# the estimate.
+LIKELIHOOD_BOUND = 2.0**-24
 
 
 class TablesNotBuilt(CodecError):
