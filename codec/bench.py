@@ -84,6 +84,20 @@ def _rss_kib(field_name: str) -> int:
     return 0
 
 
+def estimated_latent_bytes(loaded: LoadedModel, image: np.ndarray) -> float:
+    """The entropy model's own -log2 p of y and z, in bytes: what the coded bytes should match."""
+    x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255
+    backbone = loaded.model.backbone
+    was_training = backbone.training
+    backbone.eval()
+    try:
+        with torch.no_grad():
+            out = backbone(x)
+    finally:
+        backbone.train(was_training)
+    return sum(-torch.log2(lik).sum().item() for lik in out["likelihoods"].values()) / 8
+
+
 def bench_row(loaded: LoadedModel, size: int, ratio: float | None, frames, warmup: int,
               repeats: int) -> dict:
     enc = SparcEncoder(loaded, mask_ratio=ratio)
@@ -107,6 +121,9 @@ def bench_row(loaded: LoadedModel, size: int, ratio: float | None, frames, warmu
         rec["payload_bytes"] = len(frame.payload)
         rec["coded_symbols"] = frame.timings["coded_symbols"]
         rec["total_symbols"] = frame.timings["total_symbols"]
+        if not ratio:  # every entry coded: bytes against the model's estimate
+            rec["bytes_vs_estimate"] = frame.latent_bytes / estimated_latent_bytes(
+                loaded, frames[i % len(frames)])
         for k, v in rec.items():
             series.setdefault(k, []).append(float(v))
     row = {k: statistics.median(v) for k, v in series.items()}
@@ -151,9 +168,10 @@ def print_table(result: dict) -> None:
             ("dec.mask_ms", "{:>6.2f}"), ("enc.entropy_enc_ms", "{:>6.2f}"),
             ("dec.entropy_dec_ms", "{:>6.2f}"), ("total_ms", "{:>7.2f}"),
             ("entropy_time_vs_backbone", "{:>5.2f}"), ("latent_bytes", "{:>6.0f}"),
-            ("coded_symbols", "{:>6.0f}"), ("peak_rss_mib", "{:>6}")]
+            ("bytes_vs_estimate", "{:>5.3f}"), ("coded_symbols", "{:>6.0f}"),
+            ("peak_rss_mib", "{:>6}")]
     heads = ["codec", "size", "ratio", "g_a", "g_s", "h_a", "h_s", "z-enc", "z-dec", "mask",
-             "y-enc", "y-dec", "total", "ent×", "bytes", "syms", "MiB"]
+             "y-enc", "y-dec", "total", "ent×", "bytes", "b/est", "syms", "MiB"]
     print(f"model {result['model']} ({'trained' if result['trained'] else 'untrained'}), "
           f"{result['threads']} threads, medians of {result['repeats']} frames, ms")
     print(" ".join(f"{h:>7}" for h in heads))
