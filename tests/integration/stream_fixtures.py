@@ -44,6 +44,12 @@ def wait_for(cond: Callable[[], bool], timeout: float = 10.0) -> bool:
     return bool(cond())
 
 
+def edge_heard_server(robot: Robot, times: int = 1) -> bool:
+    """The edge's own telemetry says it has seen the server's token ``times`` times: the
+    robot seeing that token does not mean the edge already has its route to the server."""
+    return robot.counters("edge").get("server_joined", 0) >= times
+
+
 def tiny_policy(cameras: tuple[str, ...] = CAMERAS) -> FlowPolicy:
     torch.manual_seed(0)
     cfg = FlowPolicyConfig(cameras=cameras, image_size=SIZE, input_size=16, chunk_size=8,

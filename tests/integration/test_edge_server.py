@@ -21,6 +21,7 @@ from stream_fixtures import (
     Endpoints,
     RecordingPolicy,
     Robot,
+    edge_heard_server,
     frame_of,
     local,
     state_of,
@@ -77,7 +78,7 @@ def test_frames_decode_as_the_codec_does_and_every_obs_is_answered(codec):
         assert wait_for(lambda: robot.alive("edge"))
         server = Daemon(server_main, ep.server_config(codec), policy=policy)
         try:
-            assert wait_for(lambda: robot.alive("server"))
+            assert wait_for(lambda: robot.alive("server") and edge_heard_server(robot))
             answers = [robot.step(seq) for seq in range(steps)]
             # Telemetry is periodic: wait for the reports that cover every step.
             assert wait_for(lambda: all(

@@ -23,6 +23,7 @@ from stream_fixtures import (
     Daemon,
     Endpoints,
     Robot,
+    edge_heard_server,
     frame_of,
     local,
     state_of,
@@ -53,7 +54,8 @@ def stack():
         edge = Daemon(edge_main, ep.edge_config("jpeg"))
         server = Daemon(server_main, ep.server_config("jpeg"), policy=tiny_policy())
         try:
-            assert wait_for(lambda: robot.alive("edge") and robot.alive("server"))
+            assert wait_for(lambda: robot.alive("edge") and robot.alive("server")
+                            and edge_heard_server(robot))
             yield zs, robot
         finally:
             rcs = (server.close(), edge.close())

@@ -21,6 +21,7 @@ from stream_fixtures import (
     Endpoints,
     RecordingPolicy,
     Robot,
+    edge_heard_server,
     local,
     tiny_policy,
     wait_for,
@@ -68,16 +69,22 @@ def test_a_restarted_server_resumes_the_stream():
         server = Daemon(server_main, ep.server_config(CODEC), policy=tiny_policy())
         try:
             assert wait_for(lambda: robot.alive("edge") and robot.alive("server"))
+            # The robot seeing the server's token does not mean the edge has its route yet.
+            assert wait_for(lambda: edge_heard_server(robot, times=1))
             assert all(robot.step(seq) is not None for seq in range(3))
             assert server.close() == 0
             assert wait_for(lambda: not robot.alive("server"))
             for seq in range(3, 6):  # observations nobody answers; the stream goes on
                 robot.publish(seq)
-            assert wait_for(lambda: all(robot.counters("edge").get(f"encoded.{c}", 0) >= 6
-                                        for c in CAMERAS))
+                # One at a time, as a robot would: a burst overflows the edge's job queue,
+                # which drops the oldest frame by design.
+                assert wait_for(lambda n=seq + 1: all(
+                    robot.counters("edge").get(f"encoded.{c}", 0) >= n for c in CAMERAS)), \
+                    sorted(robot.counters("edge").items())
             second = RecordingPolicy(tiny_policy())
             server = Daemon(server_main, ep.server_config(CODEC), policy=second)
             assert wait_for(lambda: robot.alive("server"))
+            assert wait_for(lambda: edge_heard_server(robot, times=2))
             seq = resumed_at(robot, 6, RESUME_WITHIN)
             assert seq is not None, robot.counters("server")
             # From there on every observation is answered again.
