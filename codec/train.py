@@ -50,6 +50,9 @@ class BackboneTrainConfig:
     threads: int = field(default=0, metadata={"help": "torch threads (0: torch's default)"})
     seed: int = field(default=0, metadata={"help": "random seed"})
     resume: bool = field(default=False, metadata={"help": "continue from out/last.safetensors"})
+    init: str = field(default="", metadata={
+        "help": "start from this zoo name or .safetensors backbone (fine-tuning; ignored "
+                "when resuming)"})
     ship: str = field(default="", metadata={"help": "also write the final model to this zoo path"})
 
     def validate(self) -> None:
@@ -135,6 +138,20 @@ def _load_checkpoint(out: pathlib.Path, model, opt) -> tuple[int, list]:
     return meta["step"], meta["history"]
 
 
+def _init_backbone(model: SPARC, name: str) -> dict:
+    """Copy a zoo model's backbone into ``model``; what it was, for the manifest."""
+    from codec.zoo import load
+
+    start = load(name)
+    try:
+        model.backbone.load_state_dict(start.model.backbone.state_dict())
+    except RuntimeError as e:  # other widths: say which, not a page of tensor shapes
+        raise ConfigError(f"--init {name}: its backbone does not fit N={model.cfg.N}, "
+                          f"M={model.cfg.M}: {str(e).splitlines()[0]}") from e
+    log.info("initialised from %s (%s)", name, start.model_id)
+    return {"model": name, "model_id": start.model_id, "weights_hash": start.weights_hash}
+
+
 def train_backbone(cfg: BackboneTrainConfig) -> dict:
     cfg.validate()
     if cfg.threads:
@@ -149,9 +166,12 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
     model = SPARC(SparcConfig(N=cfg.N, M=cfg.M, use_selector=False)).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=0.0)
     step, history = 0, []
+    init_from = None
     if cfg.resume and (out / "last.safetensors").exists():
         step, history = _load_checkpoint(out, model, opt)
         log.info("resumed at step %d", step)
+    elif cfg.init:
+        init_from = _init_backbone(model, cfg.init)
     t0 = time.time()
     bar = tqdm(total=cfg.steps, initial=step, desc="train codec backbone", unit="step")
     while step < cfg.steps:
@@ -187,6 +207,8 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
                        "size": list(frames.shape[1:3])},
             "held_out_estimate": final, "wall_s_this_run": time.time() - t0,
         }
+        if init_from is not None:
+            manifest["init"] = init_from
         save_zoo(model, pathlib.Path(cfg.ship), manifest)
         log.info("shipped %s", cfg.ship)
     return result

@@ -50,3 +50,29 @@ def test_sparc_init_keeps_the_trained_backbone(tmp_path):
     assert sp.model.selector is not None and not sp.manifest["selector_trained"]
     for k, v in bb.model.backbone.state_dict().items():
         assert (sp.model.backbone.state_dict()[k] == v).all(), k
+
+
+def test_training_can_start_from_a_zoo_backbone(tmp_path):
+    import pytest
+
+    from sparc_stream.config import ConfigError
+
+    data = tmp_path / "demos.hdf5"
+    _demo_file(data)
+    base = dict(data=[str(data)], N=8, M=12, batch=4, frame_stride=1, val_frames=4,
+                checkpoint_every=3)
+    start = str(tmp_path / "zoo" / "start.safetensors")
+    train_backbone(BackboneTrainConfig(out=str(tmp_path / "a"), steps=3, lr=1e-3, ship=start,
+                                       **base))
+    # lr 0: the fine-tune must leave exactly the weights it started from.
+    cfg = BackboneTrainConfig(out=str(tmp_path / "b"), steps=2, lr=0.0, min_lr=0.0, init=start,
+                              ship=str(tmp_path / "zoo" / "tuned.safetensors"), **base)
+    train_backbone(cfg)
+    tuned, first = load(cfg.ship), load(start)
+    assert tuned.weights_hash == first.weights_hash
+    assert tuned.manifest["init"] == {"model": start, "model_id": first.model_id,
+                                      "weights_hash": first.weights_hash}
+    wider = BackboneTrainConfig(out=str(tmp_path / "c"), steps=1, init=start,
+                                **{**base, "N": 16})
+    with pytest.raises(ConfigError, match="does not fit N=16"):
+        train_backbone(wider)
