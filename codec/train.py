@@ -200,7 +200,9 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
         model.eval()
         model.update()
         manifest = {
-            "model_id": f"hyperprior-N{cfg.N}M{cfg.M}-l{cfg.lmbda:g}-s{step}",
+            # A fine-tune names what it started from: its steps come on top of those.
+            "model_id": (f"{init_from['model_id']}-ft{step}" if init_from is not None
+                         else f"hyperprior-N{cfg.N}M{cfg.M}-l{cfg.lmbda:g}-s{step}"),
             "trained": True, "stage": "backbone",
             "how": {"command": "sparc train codec --stage backbone", **asdict(cfg)},
             "frames": {"train": int(len(train)), "held_out": int(len(val)),

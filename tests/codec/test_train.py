@@ -72,6 +72,7 @@ def test_training_can_start_from_a_zoo_backbone(tmp_path):
     assert tuned.weights_hash == first.weights_hash
     assert tuned.manifest["init"] == {"model": start, "model_id": first.model_id,
                                       "weights_hash": first.weights_hash}
+    assert tuned.model_id == f"{first.model_id}-ft2"
     wider = BackboneTrainConfig(out=str(tmp_path / "c"), steps=1, init=start,
                                 **{**base, "N": 16})
     with pytest.raises(ConfigError, match="does not fit N=16"):
