@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from codec.baselines.synthetic import synthetic_frame
 from codec.learned import SparcDecoder, SparcEncoder
+from codec.models import bpp
 from codec.sparc import SPARC
 from codec.zoo import LoadedModel, _finish, load
 
@@ -95,7 +96,8 @@ def estimated_latent_bytes(loaded: LoadedModel, image: np.ndarray) -> float:
             out = backbone(x)
     finally:
         backbone.train(was_training)
-    return sum(-torch.log2(lik).sum().item() for lik in out["likelihoods"].values()) / 8
+    n_pix = x.shape[2] * x.shape[3]
+    return bpp(out["likelihoods"], n_pix).item() * n_pix / 8
 
 
 def bench_row(loaded: LoadedModel, size: int, ratio: float | None, frames, warmup: int,
@@ -104,6 +106,9 @@ def bench_row(loaded: LoadedModel, size: int, ratio: float | None, frames, warmu
     dec = SparcDecoder(loaded, mask_ratio=ratio)
     state = np.zeros(loaded.model.cfg.state_dim, np.float32)
     series: dict[str, list[float]] = {}
+    # Unmasked rows code every entry, so their bytes can be held to -log2 p: once per frame,
+    # outside the timed encode and decode.
+    estimates = None if ratio else [estimated_latent_bytes(loaded, f) for f in frames]
     before = _rss_kib("VmRSS")
     can_reset = _peak_rss_reset()
     for i in range(warmup + repeats):
@@ -121,9 +126,8 @@ def bench_row(loaded: LoadedModel, size: int, ratio: float | None, frames, warmu
         rec["payload_bytes"] = len(frame.payload)
         rec["coded_symbols"] = frame.timings["coded_symbols"]
         rec["total_symbols"] = frame.timings["total_symbols"]
-        if not ratio:  # every entry coded: bytes against the model's estimate
-            rec["bytes_vs_estimate"] = frame.latent_bytes / estimated_latent_bytes(
-                loaded, frames[i % len(frames)])
+        if estimates is not None:
+            rec["bytes_vs_estimate"] = frame.latent_bytes / estimates[i % len(frames)]
         for k, v in rec.items():
             series.setdefault(k, []).append(float(v))
     row = {k: statistics.median(v) for k, v in series.items()}

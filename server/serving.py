@@ -14,13 +14,13 @@ import pathlib
 import threading
 from typing import Any
 
+from server import DEFAULT_POLICY
 from server.policy.base import Policy
 from sparc_stream.config import ConfigError
 from sparc_stream.daemon_config import ServerConfig
 
 log = logging.getLogger(__name__)
 
-DEFAULT_POLICY = pathlib.Path(__file__).parent / "zoo" / "default_policy.safetensors"
 POLICIES = ("default",)
 # Options of the default policy that change inference only (not the weights).
 INFERENCE_OPTIONS = ("flow_steps", "seed")

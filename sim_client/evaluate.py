@@ -30,13 +30,11 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
+from server import DEFAULT_POLICY  # torch-free: the path only
 from sparc_stream.types import Observation
 
 log = logging.getLogger(__name__)
 
-# The shipped policy, found beside this package (checkout or install), not from the cwd.
-DEFAULT_POLICY = str(pathlib.Path(__file__).resolve().parent.parent / "server" / "zoo"
-                     / "default_policy.safetensors")
 
 
 class EvalError(ValueError):
@@ -208,7 +206,7 @@ def format_table(results: dict[str, dict[str, Any]], with_bpp: bool) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--policy", default=DEFAULT_POLICY,
+    parser.add_argument("--policy", default=str(DEFAULT_POLICY),
                         help="policy checkpoint (.safetensors with its .json) or run directory")
     parser.add_argument("--task", default="all",
                         help="lift, stack, pickplacecan, a comma list, or all")

@@ -33,7 +33,7 @@ import yaml
 
 from sparc_stream import demo_capture, demo_report
 from sparc_stream.config import ConfigError
-from sparc_stream.daemon_config import AGGREGATIONS
+from sparc_stream.daemon_config import AGGREGATIONS, SimConfig
 from sparc_stream.procs import Child, ChildFailed, Group
 from sparc_stream.session import TRANSPORT, ZenohConfig, loopback, open_session
 
@@ -64,7 +64,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the sim runs in slow motion, for machines too slow to serve 20 Hz")
     p.add_argument("--aggregation", default=None, choices=AGGREGATIONS,
                    help="realtime: how overlapping chunks merge (default: the sim's, "
-                        "latest_only)")
+                        f"{SimConfig().aggregation})")
     p.add_argument("--codec", default="hyperprior",
                    help="codec of every camera stream (any codec.registry name: hyperprior, "
                         "sparc, jpeg, webp, h264, raw, ...)")

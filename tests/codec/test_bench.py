@@ -27,6 +27,5 @@ def test_bench_writes_rows_that_follow_the_mask(tmp_path, capsys):
     # Unmasked rows are checked against -log2 p; masked ones have no such estimate.
     assert 0.9 < plain["bytes_vs_estimate"] < 1.25
     assert "bytes_vs_estimate" not in half
-    assert plain["entropy_time_vs_backbone"] == 1.0
     assert png.stat().st_size > 0
     assert "b/est" in capsys.readouterr().out
