@@ -51,6 +51,17 @@ def resumed_at(robot: Robot, first: int, limit: int) -> int | None:
     return None
 
 
+def publish_unanswered(robot: Robot, seqs: range) -> None:
+    """Observations while no server is up; the edge encodes and sends them anyway. One at a
+    time, as a robot would: a burst overflows the edge's job queue, which drops the oldest
+    frame by design."""
+    for seq in seqs:
+        robot.publish(seq)
+        assert wait_for(lambda n=seq + 1: all(
+            robot.counters("edge").get(f"encoded.{c}", 0) >= n for c in CAMERAS)), \
+            sorted(robot.counters("edge").items())
+
+
 def check_edge_saw_the_gap(robot: Robot, down_steps: int) -> None:
     """The edge's telemetry shows the server lost and back, and refreshes served."""
     def counters_show_it() -> bool:
@@ -58,7 +69,7 @@ def check_edge_saw_the_gap(robot: Robot, down_steps: int) -> None:
         return (c.get("server_lost", 0) >= 1 and c.get("server_joined", 0) >= 2
                 and all(c.get(f"refresh_served.{cam}", 0) >= 1 for cam in CAMERAS)
                 and all(c.get(f"sent_without_server.{cam}", 0) >= down_steps for cam in CAMERAS))
-    assert wait_for(counters_show_it), robot.counters("edge")
+    assert wait_for(counters_show_it), sorted(robot.counters("edge").items())
 
 
 def test_a_restarted_server_resumes_the_stream():
@@ -74,13 +85,7 @@ def test_a_restarted_server_resumes_the_stream():
             assert all(robot.step(seq) is not None for seq in range(3))
             assert server.close() == 0
             assert wait_for(lambda: not robot.alive("server"))
-            for seq in range(3, 6):  # observations nobody answers; the stream goes on
-                robot.publish(seq)
-                # One at a time, as a robot would: a burst overflows the edge's job queue,
-                # which drops the oldest frame by design.
-                assert wait_for(lambda n=seq + 1: all(
-                    robot.counters("edge").get(f"encoded.{c}", 0) >= n for c in CAMERAS)), \
-                    sorted(robot.counters("edge").items())
+            publish_unanswered(robot, range(3, 6))
             second = RecordingPolicy(tiny_policy())
             server = Daemon(server_main, ep.server_config(CODEC), policy=second)
             assert wait_for(lambda: robot.alive("server"))
@@ -117,14 +122,15 @@ def test_a_killed_server_process_is_replaced(tmp_path):
         server = None
         try:
             assert wait_for(lambda: robot.alive("edge") and robot.alive("server"), timeout=60)
+            assert wait_for(lambda: edge_heard_server(robot, times=1))
             assert all(robot.step(seq) is not None for seq in range(3))
             proc.send_signal(signal.SIGKILL)  # no goodbye: its token goes with its session
             proc.wait(timeout=10)
             assert wait_for(lambda: not robot.alive("server"), timeout=30)
-            for seq in range(3, 6):
-                robot.publish(seq)
+            publish_unanswered(robot, range(3, 6))
             server = Daemon(server_main, cfg, policy=tiny_policy())
             assert wait_for(lambda: robot.alive("server"))
+            assert wait_for(lambda: edge_heard_server(robot, times=2))
             seq = resumed_at(robot, 6, RESUME_WITHIN)
             assert seq is not None, robot.counters("server")
             check_edge_saw_the_gap(robot, down_steps=3)
