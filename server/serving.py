@@ -43,10 +43,32 @@ def load_serving_policy(cfg: ServerConfig) -> Policy:
     if unknown:
         raise ConfigError(f"policy option(s) {unknown} unknown; the default policy takes "
                           f"{list(INFERENCE_OPTIONS)}")
+    check_device(cfg.device)
     from server.policy import load_policy  # torch and the model: only once the file exists
 
     policy = load_policy(path, device=cfg.device)
     return with_options(policy, cfg.policy_options)
+
+
+def check_device(device: str) -> None:
+    """Refuse a torch device this machine lacks (``cuda`` without CUDA) before loading onto it."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError) as e:
+        raise ConfigError(f"device={device!r} is not a torch device ({e})") from e
+    if dev.type == "cpu":
+        return
+    if dev.type != "cuda":
+        raise ConfigError(f"device={device!r}: the server runs on cpu or cuda[:N]")
+    if not torch.cuda.is_available():
+        why = ("no CUDA device is visible" if torch.version.cuda else
+               f"this torch ({torch.__version__}) is built without CUDA")
+        raise ConfigError(f"device={device!r}: {why}; use --device cpu")
+    if dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ConfigError(f"device={device!r}: this machine has "
+                          f"{torch.cuda.device_count()} CUDA device(s)")
 
 
 def with_options(policy: Any, options: dict[str, Any]) -> Any:

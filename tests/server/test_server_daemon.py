@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import subprocess
+import sys
 import threading
 import time
 
@@ -355,6 +357,34 @@ def test_start_up_errors_are_reported_not_raised(caplog):
     assert "takes no option(s) ['quality']" in caplog.text
     assert main(ServerConfig(cameras=CAMS, codec="webm"), policy=policy) == 2
     assert "unknown codec 'webm'" in caplog.text
+
+
+def _missing_cuda_device() -> str:
+    import torch
+
+    # Without CUDA "cuda" is missing; with it, the index one past the last device.
+    return f"cuda:{torch.cuda.device_count()}" if torch.cuda.is_available() else "cuda"
+
+
+def test_a_device_this_machine_lacks_is_refused_before_loading(tmp_path):
+    path = save_policy(small_policy(), tmp_path / "p.safetensors")
+    cfg = ServerConfig(cameras=CAMS, policy_path=str(path))
+    with pytest.raises(ConfigError, match="CUDA|CUDA device"):
+        load_serving_policy(dataclasses.replace(cfg, device=_missing_cuda_device()))
+    with pytest.raises(ConfigError, match="not a torch device"):
+        load_serving_policy(dataclasses.replace(cfg, device="gpu0"))
+    assert load_serving_policy(dataclasses.replace(cfg, device="cpu")).cameras == CAMS
+
+
+def test_sparc_server_device_without_cuda_is_an_error_line_not_a_traceback(tmp_path):
+    path = save_policy(small_policy(), tmp_path / "p.safetensors")
+    out = subprocess.run(
+        [sys.executable, "-m", "sparc_stream.cli", "server", "--device", _missing_cuda_device(),
+         "--policy-path", str(path), "--cameras", *CAMS, "--codec", "jpeg",
+         "--no-multicast-scouting"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "Traceback" not in out.stderr
+    assert "server: device=" in out.stderr
 
 
 def test_sparc_server_help_lists_every_option(capsys):
