@@ -19,7 +19,8 @@ from collections.abc import Mapping
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save
 
 from server.policy.base import CheckpointError, tensors_hash
 from server.policy.flow import MODEL_ID, FlowPolicy, FlowPolicyConfig
@@ -30,12 +31,39 @@ FORMAT = "sparc-policy-checkpoint/1"
 _STEP = re.compile(r"^ckpt_(\d+)\.json$")
 
 
+def canonical_header(data: bytes) -> bytes:
+    """safetensors bytes with the JSON header's keys sorted.
+
+    The library writes ``__metadata__`` in its hash map's order, which changes from
+    process to process: two saves of the same tensors differed in the header alone.
+    Offsets in the header count from the end of the header, so rewriting it is safe.
+    """
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + n])
+    text = json.dumps(header, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode()
+    text += b" " * (-len(text) % 8)  # the format pads the header to 8 bytes with spaces
+    return len(text).to_bytes(8, "little") + text + data[8 + n:]
+
+
 def _atomic_save(tensors: Mapping[str, torch.Tensor], path: pathlib.Path,
                  metadata: dict[str, str] | None = None) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp),
-              metadata=metadata)
+    data = save({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, metadata=metadata)
+    tmp.write_bytes(canonical_header(data))
     os.replace(tmp, path)
+
+
+def holds(path: pathlib.Path, weights_hash: str, metadata: dict[str, str]) -> bool:
+    """Whether ``path`` already holds exactly these tensors (by hash) and metadata."""
+    if not path.exists():
+        return False
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            if f.metadata() != metadata:
+                return False
+        return tensors_hash(load_file(str(path))) == weights_hash
+    except (SafetensorError, OSError, ValueError):
+        return False  # unreadable: rewrite it
 
 
 def _atomic_write_json(data: Mapping[str, Any], path: pathlib.Path) -> None:
@@ -71,7 +99,13 @@ def save_policy(policy: FlowPolicy, path: pathlib.Path, extra: Mapping[str, Any]
     if path.suffix != ".safetensors":
         raise CheckpointError(f"policy weights go to a .safetensors file, got {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_save(policy.state_dict(), path, metadata={"format": FORMAT, "model_id": MODEL_ID})
+    metadata = {"format": FORMAT, "model_id": MODEL_ID}
+    # Unchanged weights keep their file, byte for byte (and its mtime): re-exporting a
+    # policy with a new eval report touches the manifest only.
+    if holds(path, policy.weights_hash, metadata):
+        log.info("%s already holds weights %s; left as it is", path, policy.weights_hash[:12])
+    else:
+        _atomic_save(policy.state_dict(), path, metadata=metadata)
     if train_state is not None:
         _atomic_save(train_state, train_state_path(path))
     record = policy_record(policy)

@@ -28,6 +28,34 @@ def test_save_load_round_trip_gives_identical_actions(policy, tmp_path):
     assert load_policy(tmp_path / "p.json").weights_hash == policy.weights_hash
 
 
+def test_the_safetensors_header_is_written_in_one_order(policy, tmp_path):
+    from safetensors.torch import save
+
+    from server.policy.checkpoint import canonical_header
+
+    data = save({"b": torch.ones(3), "a": torch.zeros(2, dtype=torch.int64)},
+                metadata={"format": "f", "model_id": "m"})
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + n])
+    # The library's metadata map has no fixed order: build the other order by hand.
+    shuffled = {k: dict(reversed(v.items())) if isinstance(v, dict) else v
+                for k, v in reversed(header.items())}
+    text = json.dumps(shuffled, separators=(",", ":")).encode()
+    other = len(text).to_bytes(8, "little") + text + data[8 + n:]
+    assert other != data and canonical_header(other) == canonical_header(data)
+    path = save_policy(policy, tmp_path / "p.safetensors")
+    assert canonical_header(path.read_bytes()) == path.read_bytes()
+    assert load_policy(path).weights_hash == policy.weights_hash
+
+
+def test_a_changed_policy_is_rewritten(policy, tmp_path):
+    path = save_policy(policy, tmp_path / "p.safetensors")
+    with torch.no_grad():
+        policy.action_out.bias.add_(1.0)
+    save_policy(policy, path)
+    assert load_policy(path).weights_hash == policy.weights_hash
+
+
 def test_weights_that_do_not_match_the_sidecar_are_refused(policy, tmp_path):
     path = save_policy(policy, tmp_path / "p.safetensors")
     tensors = load_file(str(path))

@@ -88,3 +88,13 @@ def test_export_ships_weights_with_their_own_eval_only(demo_file, tmp_path):
     assert manifest["training"]["step"] == 2
     assert manifest["data"]["files"] == [str(demo_file)]
     assert manifest["notes"] == ["tiny test run"]
+
+    # The same weights again with a new report: the weights file is left alone, byte for
+    # byte and untouched on disk; only the manifest changes.
+    weights = zoo.with_suffix(".safetensors")
+    before, stat = weights.read_bytes(), weights.stat()
+    assert main(["export", "policy", "--checkpoint", str(out), "--eval", str(good),
+                 "--out", str(zoo), "--note", "re-exported"]) == 0
+    assert weights.read_bytes() == before
+    assert (weights.stat().st_mtime_ns, weights.stat().st_ino) == (stat.st_mtime_ns, stat.st_ino)
+    assert json.loads(zoo.with_suffix(".json").read_text())["notes"] == ["re-exported"]
