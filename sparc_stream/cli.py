@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train codec": ("codec.train_cli", "train the learned codec"),
     "train policy": ("server.train_cli", "train the default flow-matching policy"),
     "record": ("sim_client.record", "record scripted-expert demonstrations to robomimic HDF5"),
+    "frame": ("sim_client.frame", "render one camera frame of a task to an image file"),
     "experts": ("sim_client.expert_eval", "measure scripted-expert success rates"),
     "eval": ("sim_client.evaluate", "closed-loop policy success per task (lockstep)"),
     "export policy": ("server.policy.export", "ship a trained policy and its eval to the zoo"),

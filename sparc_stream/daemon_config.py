@@ -124,7 +124,7 @@ class EdgeConfig:
     codec_options: dict[str, Any] = _opt({}, "codec options as KEY=VALUE, e.g. quality=80 crf=38")
     codec_weights: str = _opt("", "weights file of a learned codec (empty: the shipped model)")
     # No device option: a learned codec's hyper-synthesis and mask run on the CPU on both
-    # ends, so their entropy parameters match bit for bit (DESIGN.md, determinism).
+    # ends, so their entropy parameters match bit for bit (docs/ARCHITECTURE.md, determinism).
     threads: int = _opt(1, "torch CPU threads of a learned codec")
     telemetry_period_s: float = _telemetry()
     zenoh: ZenohConfig = _zenoh()

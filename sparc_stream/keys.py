@@ -1,4 +1,4 @@
-"""Every Zenoh key expression SPARC Stream uses, in one place (DESIGN.md's table).
+"""Every Zenoh key expression SPARC Stream uses, in one place (docs/ARCHITECTURE.md's table).
 
     sparc/<robot>/raw/<camera>      robot -> edge, same host (raw frames, shared memory)
     sparc/<robot>/obs               robot -> edge and server (seq, state, instruction)
