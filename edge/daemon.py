@@ -44,7 +44,7 @@ import time
 import numpy as np
 
 from codec.api import CodecError, StreamEncoder
-from edge.encoders import make_encoders
+from codec.streams import open_encoders
 from edge.pairing import Job, Pairer
 from edge.sources import OpenCVSource, SourceError
 from sparc_stream import keys, session, wire
@@ -302,7 +302,7 @@ def main(cfg: EdgeConfig, stop: threading.Event | None = None) -> int:
     stop = stop or threading.Event()
     try:
         cfg.validate()
-        encoders = make_encoders(cfg)
+        encoders = open_encoders(cfg.codec, cfg.cameras, cfg.codec_options, cfg.codec_weights)
     except (ConfigError, CodecError) as e:
         log.error("edge: %s", e)
         return 2

@@ -49,8 +49,8 @@ from codec.api import (
     StreamDecoder,
     StreamGap,
 )
+from codec.streams import open_decoders
 from server.assembler import Arrival, Assembler, Complete
-from server.decoders import make_decoders
 from server.policy.base import Policy, PolicyError
 from server.serving import LatestSlot, check_cameras, load_serving_policy
 from sparc_stream import keys, session, wire
@@ -342,7 +342,7 @@ def main(cfg: ServerConfig, policy: Policy | None = None,
             raise ConfigError("--rerun is not implemented by the server yet")
         policy = policy if policy is not None else load_serving_policy(cfg)
         check_cameras(policy, cfg.cameras)
-        decoders = make_decoders(cfg)
+        decoders = open_decoders(cfg.codec, cfg.cameras, cfg.codec_options, cfg.codec_weights)
     except (ConfigError, CodecError, PolicyError) as e:
         log.error("server: %s", e)
         return 2

@@ -16,7 +16,6 @@ bytes are reported beside them.
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import logging
 import math
@@ -65,39 +64,25 @@ def parse_codec_options(items: list[str]) -> dict[str, Any]:
     return options
 
 
-def _accepted(factory, options: dict[str, Any], camera: str) -> dict[str, Any]:
-    """The options a constructor takes, plus ``camera`` for per-camera (learned) codecs.
-
-    Encoders and decoders take different options (a JPEG decoder has no quality);
-    an option that neither side takes is an error rather than silently ignored.
-    """
-    params = inspect.signature(factory).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        return {**options}
-    kept = {k: v for k, v in options.items() if k in params}
-    if "camera" in params and "camera" not in options:
-        kept["camera"] = camera
-    return kept
-
-
 class CodecStreams:
-    """One encoder/decoder pair per camera, as the edge and server hold them."""
+    """One encoder/decoder pair per camera, opened as the edge and the server open theirs."""
 
     def __init__(self, name: str, options: dict[str, Any], cameras: tuple[str, ...]):
-        from codec.registry import _classes, make_decoder, make_encoder
+        from codec.api import CodecError
+        from codec.streams import open_decoders, open_encoders, split_options
 
-        enc_cls, dec_cls = _classes(name)
-        known = set(inspect.signature(enc_cls).parameters) | set(
-            inspect.signature(dec_cls).parameters)
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise EvalError(f"codec {name!r} takes no option(s) {unknown}; "
-                            f"it takes {sorted(known - {'camera'})}")
+        try:
+            enc_options, dec_options = split_options(name, options)
+            self.encoders = open_encoders(name, cameras, enc_options)
+            self.decoders = open_decoders(name, cameras, dec_options)
+        except CodecError as e:
+            raise EvalError(str(e)) from e
         self.name, self.options = name, options
-        self.encoders = {c: make_encoder(name, **_accepted(enc_cls, options, c)) for c in cameras}
-        self.decoders = {c: make_decoder(name, **_accepted(dec_cls, options, c)) for c in cameras}
-        # Per frame, all cameras: bpp of y + z alone (the paper's figure, as `sparc demo`
-        # reports it) and the whole payload (headers included).
+        self.reset_counters()
+
+    def reset_counters(self) -> None:
+        """Start counting anew (per task): per frame, all cameras, the bpp of y + z alone
+        (the paper's figure, as `sparc demo` reports it) and the whole payload's bytes."""
         self.bits: list[float] = []
         self.payload_bytes: list[int] = []
 
@@ -161,7 +146,7 @@ def evaluate_task(task: str, policy, cfg: argparse.Namespace,
     t0 = time.perf_counter()
     episodes: list[Episode] = []
     if streams is not None:
-        streams.bits, streams.payload_bytes = [], []
+        streams.reset_counters()
     try:
         max_steps = cfg.max_steps or env.horizon
         bar = tqdm(range(cfg.episodes), desc=f"eval {task}", unit="ep", file=sys.stderr)

@@ -105,15 +105,13 @@ def split_codec_options(codec: str, options: dict[str, str]) -> tuple[dict, dict
     """(edge options, server options): each side's constructor takes only its own."""
     if not options:
         return {}, {}
-    import inspect
+    from codec.api import CodecError
+    from codec.streams import split_options  # only with options: a learned codec imports torch
 
-    from codec.registry import _classes  # only with options: a learned codec imports torch
-
-    params = [set(inspect.signature(cls).parameters) for cls in _classes(codec)]
-    unknown = sorted(set(options) - params[0] - params[1])
-    if unknown:
-        raise ConfigError(f"codec {codec!r} takes no option(s) {unknown}")
-    return tuple({k: v for k, v in options.items() if k in p} for p in params)  # type: ignore
+    try:
+        return split_options(codec, options)
+    except CodecError as e:  # an unknown codec too: one error line, as for a bad option
+        raise ConfigError(str(e)) from e
 
 
 def _kv(options: dict[str, str]) -> list[str]:

@@ -2,8 +2,8 @@
 
 The sim records its camera frames, executed actions, stalls and latency while
 it runs (``sim_client.recording``, entities ``sim/...``). After the run the
-demo replays every frame it heard through the server's own decoders
-(``server.decoders``, same codec, options and weights; decoding is
+demo replays every frame it heard through decoders opened as the server opens its
+(``codec.streams``, same codec, options and weights; decoding is
 deterministic, so these are the images the policy saw) and adds, per camera
 and observation (timeline ``obs_seq``, shared with the sim's part):
 
@@ -151,12 +151,10 @@ def write(path: pathlib.Path, observer, report: dict[str, Any], workdir: pathlib
           codec: str, options: dict[str, Any], weights: str) -> dict[str, Any]:
     import rerun as rr
 
-    from server.decoders import make_decoders
-    from sparc_stream.daemon_config import ServerConfig
+    from codec.streams import open_decoders
 
     cameras = tuple(observer.cameras)
-    decoders = make_decoders(ServerConfig(codec=codec, codec_options=dict(options),
-                                          codec_weights=weights, cameras=cameras))
+    decoders = open_decoders(codec, cameras, options, weights)
     part = workdir / "demo.rrd"
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=RECORDING_ID)
     rec.save(str(part))

@@ -86,3 +86,17 @@ def test_codec_options_nobody_takes_are_refused():
         CodecStreams("jpeg", {"qualty": 50}, ("agentview",))
     streams = CodecStreams("jpeg", {"quality": 50}, ("agentview", "sideview"))
     assert set(streams.encoders) == {"agentview", "sideview"}
+
+
+def test_codec_stream_counters_start_anew_per_task():
+    from codec.baselines.synthetic import synthetic_frame
+    from sim_client.evaluate import CodecStreams
+    from sparc_stream.types import Observation
+
+    streams = CodecStreams("jpeg", {"quality": 50}, ("agentview", "sideview"))
+    obs = Observation(images={c: synthetic_frame(64, 64) for c in streams.encoders},
+                      state=torch.zeros(9).numpy(), instruction="lift")
+    assert streams.roundtrip(obs).images["sideview"].shape == (64, 64, 3)
+    assert len(streams.bits) == len(streams.payload_bytes) == 2 and min(streams.bits) > 0
+    streams.reset_counters()
+    assert streams.bits == [] and streams.payload_bytes == []

@@ -21,8 +21,8 @@ from policy_fixtures import tiny_config
 
 from codec.baselines.synthetic import synthetic_frame
 from codec.registry import make_encoder
+from codec.streams import open_decoders
 from server.daemon import ServerDaemon, main
-from server.decoders import make_decoders
 from server.policy.checkpoint import save_policy
 from server.policy.flow import FlowPolicy
 from server.serving import DEFAULT_POLICY, load_serving_policy
@@ -82,7 +82,7 @@ class Rig:
         self.policy = policy or small_policy()
         self.zs = session.open_session(self.cfg.zenoh)
         self.metrics = Metrics("server")
-        decoders = make_decoders(self.cfg)
+        decoders = open_decoders(codec, CAMS, self.cfg.codec_options, self.cfg.codec_weights)
         if wrap is not None:
             decoders = {c: wrap(d) for c, d in decoders.items()}
         self.daemon = ServerDaemon(self.cfg, self.zs, decoders, self.policy, self.metrics)
