@@ -158,6 +158,40 @@ def test_entropy_table_follows_the_gaussian():
     assert h[0] < h[1] < h[2]
 
 
+SHIPPED_CODEC = ROOT / "codec" / "zoo" / "hyperprior.json"
+
+
+@pytest.mark.sim
+def test_the_readme_main_job_succeeds_at_the_shipped_codecs_rate(tmp_path):
+    # `sparc demo` as the README runs it, one episode: three processes, real Zenoh, real
+    # rendering, the shipped codec and policy. Lift seed 42 succeeds lockstep (20/20 on
+    # seeds 42-61, results/demo_lockstep.json).
+    codec = json.loads(SHIPPED_CODEC.read_text())
+    policy = json.loads(SHIPPED_POLICY.with_suffix(".json").read_text())
+    t0 = time.monotonic()
+    out = subprocess.run(
+        [sys.executable, "-m", "sparc_stream.cli", "demo", "--episodes", "1", "--workdir",
+         str(tmp_path), "--json", str(tmp_path / "demo.json")],
+        capture_output=True, text=True, timeout=240)
+    wall = time.monotonic() - t0
+    assert out.returncode == 0, out.stderr[-3000:]
+    report = json.loads((tmp_path / "demo.json").read_text())
+    assert report["summary"]["successes"] == report["summary"]["episodes"] == 1, out.stdout
+    # The frames were coded by the shipped weights, and the policy was the shipped one.
+    assert (report["codec"]["model"], report["codec"]["weights_hash"]) == (
+        codec["model_id"], codec["weights_hash"])
+    assert f"weights {policy['weights_hash'][:12]}" in (tmp_path / "server.log").read_text()
+    # Latent bytes (y + z) per observation, from the server's own per-frame figures, against
+    # the shipped codec's measured held-out Lift rate (bpp over all cameras).
+    sim = json.loads((tmp_path / "sim.json").read_text())
+    cams = sim["cameras"]
+    per_obs = [sum(o["server"][f"latent_bytes.{c}"] for c in cams) for o in sim["observations"]]
+    bpp = codec["held_out_by_task"]["lift"]["after"][0]
+    expected = bpp * 128 * 128 / 8 * len(cams)
+    assert per_obs and abs(np.mean(per_obs) / expected - 1) < 0.2, (np.mean(per_obs), expected)
+    assert wall < 120, f"the one-episode demo took {wall:.0f} s"
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not SHIPPED_POLICY.exists(), reason="no shipped policy in server/zoo")
 def test_the_demo_runs_end_to_end_with_the_shipped_weights(tmp_path):
