@@ -16,6 +16,7 @@ bytes are reported beside them.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -116,46 +117,130 @@ class Episode:
 
 
 def run_episode(env, policy, seed: int, execute: int, max_steps: int,
-                streams: CodecStreams | None = None) -> Episode:
-    """Observe -> infer -> execute ``execute`` actions, until success or ``max_steps``."""
+                streams: CodecStreams | None = None, delay: int = 0,
+                pass_committed: bool = False) -> Episode:
+    """Observe -> infer -> execute ``execute`` actions, until success or ``max_steps``.
+
+    ``delay`` d replays asynchronous chunking without a network: a chunk answers the
+    observation of step s but reaches the robot at step s + d, so the robot meanwhile
+    executes d more actions of the previous chunk (its committed prefix) and takes the
+    new one from index d on, as the action queue's executed-step drop does. With
+    ``pass_committed`` the observation carries that prefix for a delay-aware policy.
+    The episode's first chunk is awaited (the robot stands still), as on the robot.
+    """
     env.reset(seed)
     if streams is not None:
         streams.reset()
-    steps, infer_ms = 0, []
+    steps, infer_ms, previous = 0, [], None
     while steps < max_steps:
         obs = env.observe(with_images=True)
         if streams is not None:
             obs = streams.roundtrip(obs)
+        # Index i of a chunk is the action due i steps after its observation.
+        committed = None if previous is None else previous[execute:execute + delay]
+        if committed is not None and pass_committed:
+            obs = dataclasses.replace(obs, committed=committed)
         chunk = policy.infer(obs)
         infer_ms.append(chunk.timings.get("infer_ms", 0.0))
-        for action in chunk.actions[:execute]:
+        if committed is None:
+            queue = list(chunk.actions[:execute])
+        else:
+            queue = [*committed, *chunk.actions[delay:execute]]
+        for action in queue:
             env.step(action)
             steps += 1
             if env.success():
                 return Episode(seed, True, steps, len(infer_ms), float(np.mean(infer_ms)))
             if steps >= max_steps:
                 break
+        previous = chunk.actions
     return Episode(seed, False, steps, len(infer_ms), float(np.mean(infer_ms)))
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(policy_path: str, threads: int, codec: str | None,
+                 options: dict[str, Any]) -> None:
+    """A worker process of ``--workers``: its own policy, codec streams and sims."""
+    import torch
+
+    from server.policy import load_policy
+
+    torch.set_num_threads(max(1, threads))
+    policy = load_policy(policy_path)
+    _WORKER.update(policy=policy, envs={},
+                   streams=CodecStreams(codec, options, policy.cameras) if codec else None)
+
+
+def _worker_episode(task: str, seed: int, execute: int, max_steps: int | None, delay: int,
+                    pass_committed: bool) -> tuple[Episode, list[float], list[int]]:
+    from sim_client.envs import make_env
+
+    policy, streams = _WORKER["policy"], _WORKER["streams"]
+    env = _WORKER["envs"].get(task)
+    if env is None:
+        env = _WORKER["envs"][task] = make_env(task, image_size=policy.image_size, seed=seed)
+    if streams is not None:
+        streams.bits, streams.payload_bytes = [], []
+    ep = run_episode(env, policy, seed, execute, max_steps or env.horizon, streams,
+                     delay=delay, pass_committed=pass_committed)
+    return ep, (streams.bits if streams else []), (streams.payload_bytes if streams else [])
+
+
+def _parallel_episodes(task: str, cfg: argparse.Namespace,
+                       streams: CodecStreams | None) -> tuple[list[Episode], int]:
+    """Episodes of ``task`` over ``cfg.workers`` processes, in seed order; each worker keeps
+    its policy and sim across episodes. Codec figures land in ``streams``' counters."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from sim_client.envs import TASKS
+
+    codec = streams.name if streams is not None else None
+    options = streams.options if streams is not None else {}
+    ctx = multiprocessing.get_context("spawn")  # torch and MuJoCo do not survive fork
+    done: dict[int, tuple] = {}
+    with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(str(cfg.policy), cfg.threads, codec, options)) as pool:
+        futures = {pool.submit(_worker_episode, task, cfg.seed + i, cfg.execute,
+                               cfg.max_steps, cfg.delay, cfg.pass_committed): i
+                   for i in range(cfg.episodes)}
+        bar = tqdm(as_completed(futures), total=len(futures), desc=f"eval {task}", unit="ep",
+                   file=sys.stderr)
+        for fut in bar:
+            done[futures[fut]] = fut.result()
+            bar.set_postfix(success=f"{sum(r[0].success for r in done.values())}/{len(done)}")
+    episodes = [done[i][0] for i in sorted(done)]
+    if streams is not None:
+        for i in sorted(done):
+            streams.bits += done[i][1]
+            streams.payload_bytes += done[i][2]
+    return episodes, cfg.max_steps or TASKS[task].horizon
 
 
 def evaluate_task(task: str, policy, cfg: argparse.Namespace,
                   streams: CodecStreams | None) -> dict[str, Any]:
     from sim_client.envs import make_env
 
-    env = make_env(task, image_size=policy.image_size, seed=cfg.seed)
     t0 = time.perf_counter()
     episodes: list[Episode] = []
     if streams is not None:
-        streams.reset_counters()
-    try:
-        max_steps = cfg.max_steps or env.horizon
-        bar = tqdm(range(cfg.episodes), desc=f"eval {task}", unit="ep", file=sys.stderr)
-        for i in bar:
-            ep = run_episode(env, policy, cfg.seed + i, cfg.execute, max_steps, streams)
-            episodes.append(ep)
-            bar.set_postfix(success=f"{sum(e.success for e in episodes)}/{len(episodes)}")
-    finally:
-        env.close()
+        streams.bits, streams.payload_bytes = [], []
+    if getattr(cfg, "workers", 1) > 1:
+        episodes, max_steps = _parallel_episodes(task, cfg, streams)
+    else:
+        env = make_env(task, image_size=policy.image_size, seed=cfg.seed)
+        try:
+            max_steps = cfg.max_steps or env.horizon
+            bar = tqdm(range(cfg.episodes), desc=f"eval {task}", unit="ep", file=sys.stderr)
+            for i in bar:
+                ep = run_episode(env, policy, cfg.seed + i, cfg.execute, max_steps, streams,
+                                 delay=cfg.delay, pass_committed=cfg.pass_committed)
+                episodes.append(ep)
+                bar.set_postfix(success=f"{sum(e.success for e in episodes)}/{len(episodes)}")
+        finally:
+            env.close()
     k, n = sum(e.success for e in episodes), len(episodes)
     lo, hi = wilson_interval(k, n)
     result = {
@@ -201,10 +286,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="actions executed from each chunk before re-planning")
     parser.add_argument("--max-steps", type=int, default=0,
                         help="cap on control steps per episode (0: the task's horizon)")
+    parser.add_argument("--delay", type=int, default=0,
+                        help="replay asynchronous chunking: each chunk reaches the robot this "
+                             "many control steps after its observation (0: lockstep)")
+    parser.add_argument("--committed", choices=("auto", "pass", "drop"), default="auto",
+                        help="with --delay, give the policy the actions the robot is committed "
+                             "to (auto: when the policy was trained for the delay)")
     parser.add_argument("--codec", default=None, help="pass every frame through this codec")
     parser.add_argument("--codec-option", action="append", default=[], metavar="KEY=VALUE",
                         help="codec constructor option, repeatable (e.g. quality=50)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for inference")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="episodes in parallel over this many processes (each with "
+                             "--threads torch threads, its own policy and sims)")
     parser.add_argument("--json", type=pathlib.Path, default=None, help="write results here")
 
 
@@ -231,6 +325,15 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     policy = load_policy(args.policy)
     if args.execute > policy.chunk_size:
         raise EvalError(f"--execute {args.execute} exceeds the chunk size {policy.chunk_size}")
+    if not 0 <= args.delay <= args.execute or args.execute + args.delay > policy.chunk_size:
+        raise EvalError(f"--delay {args.delay} must be in [0, --execute {args.execute}] and "
+                        f"leave execute + delay <= the chunk size {policy.chunk_size}")
+    max_delay = getattr(policy, "max_delay", 0)
+    if args.committed == "pass" and args.delay > max_delay:
+        raise EvalError(f"--committed pass: the policy conditions on at most {max_delay} "
+                        f"committed actions, --delay is {args.delay}")
+    args.pass_committed = args.delay > 0 and (
+        args.committed == "pass" or (args.committed == "auto" and args.delay <= max_delay))
     options = parse_codec_options(args.codec_option)
     streams = CodecStreams(args.codec, options, policy.cameras) if args.codec else None
     t0 = time.perf_counter()
@@ -240,7 +343,8 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         "weights_hash": policy.weights_hash,
         "codec": {"name": args.codec, "options": options} if args.codec else None,
         "seed": args.seed, "episodes_per_task": args.episodes, "execute": args.execute,
-        "image_size": policy.image_size, "lockstep": True,
+        "image_size": policy.image_size, "lockstep": args.delay == 0, "delay": args.delay,
+        "committed_passed": args.pass_committed, "max_delay": getattr(policy, "max_delay", 0),
         "wall_s": round(time.perf_counter() - t0, 1),
         "argv": [pathlib.Path(sys.argv[0]).name, *sys.argv[1:]],
         "tasks": results,

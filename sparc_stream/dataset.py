@@ -278,3 +278,15 @@ def iter_demos(path: str | os.PathLike, cameras: Sequence[str] | None = None,
 def read_demos(path: str | os.PathLike, cameras: Sequence[str] | None = None,
                load_images: bool = True) -> list[Demo]:
     return list(iter_demos(path, cameras=cameras, load_images=load_images))
+
+
+def chunk_steps(index: np.ndarray, episode_end: np.ndarray,
+                chunk: int) -> tuple[np.ndarray, np.ndarray]:
+    """Step indices of the action chunks starting at ``index`` (B,) and their validity.
+
+    Steps past the episode end repeat its last step and are marked invalid, so a batch
+    keeps its shape and a loss can leave them out. ``episode_end`` is per step (exclusive).
+    """
+    steps = index[:, None] + np.arange(chunk)[None, :]
+    end = episode_end[index, None]
+    return np.minimum(steps, end - 1), steps < end

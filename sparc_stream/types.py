@@ -23,6 +23,9 @@ class Observation:
     instruction: str
     seq: int = 0
     task: str = ""
+    # Actions (d, ACTION_DIM) the robot executes from this observation's step on, before
+    # the answer can arrive: a delay-aware policy continues from them. None: lockstep.
+    committed: np.ndarray | None = None
 
 
 @dataclass

@@ -19,6 +19,7 @@ import torch
 
 from server.policy.base import PolicyInputError
 from server.policy.modules import resize
+from sparc_stream.dataset import chunk_steps
 
 log = logging.getLogger(__name__)
 
@@ -92,9 +93,7 @@ def normalization_stats(data: ChunkData) -> dict[str, np.ndarray]:
 def make_batch(data: ChunkData, index: np.ndarray, chunk: int,
                instruction_ids: torch.Tensor) -> dict[str, torch.Tensor]:
     """The ``action_loss`` batch for frames ``index``; chunks past an episode end are masked."""
-    steps = index[:, None] + np.arange(chunk)[None, :]
-    valid = steps < data.episode_end[index, None]
-    steps = np.minimum(steps, data.episode_end[index, None] - 1)
+    steps, valid = chunk_steps(index, data.episode_end, chunk)
     return {
         "images": torch.from_numpy(data.images[index]).float() / 255.0,
         "state": torch.from_numpy(data.state[index]),

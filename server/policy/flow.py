@@ -12,6 +12,16 @@ convention of interpolating noise -> actions):
 
 Inference integrates dx/dt = v_θ from t = 0 to 1 with ``flow_steps`` Euler
 steps from seeded noise, so the same observation always gives the same chunk.
+
+Delay conditioning (training-time real-time chunking, Black et al. 2025,
+arXiv 2512.05964): every action token carries its own flow time. A policy
+trained with ``max_delay`` D > 0 draws a delay d ∈ [0, D] per example; the
+first d actions of the expert chunk are given clean (their flow time is 1,
+"already data") and the loss is taken on the rest. At inference the d actions
+the robot is already committed to (its queue between the observation and the
+answer's arrival) are written into the prefix at every Euler step with time 1,
+so the chunk continues the motion the robot is actually making. d = 0 is the
+plain policy; no extra inference cost for any d.
 """
 
 from __future__ import annotations
@@ -66,6 +76,15 @@ class FlowPolicyConfig:
     time_beta: float = 1.5  # t = 1 - u^(1/β): more weight on the noisy end, as pi0 does
     shift_pad: int = 4  # random-shift augmentation (pixels at input_size), training only
     seed: int = 0  # seed of the inference noise
+    # Longest committed prefix (actions) the policy was trained to condition on; 0: none
+    # (a policy from before delay conditioning, or trained without it).
+    max_delay: int = 0
+
+    def delay_weights(self) -> list[float]:
+        """Training distribution of the delay d = 0..max_delay: linearly more weight on small
+        d (d = 0, the lockstep case, weighs most), as the RTC paper weights towards small d."""
+        w = [float(self.max_delay + 1 - d) for d in range(self.max_delay + 1)]
+        return [x / sum(w) for x in w]
 
     def validate(self) -> None:
         if not self.cameras:
@@ -79,6 +98,9 @@ class FlowPolicyConfig:
                              f"n_heads {self.n_heads}")
         if self.time_beta <= 0:
             raise ValueError(f"time_beta must be positive, got {self.time_beta}")
+        if not 0 <= int(self.max_delay) < int(self.chunk_size):
+            raise ValueError(f"max_delay must be in [0, chunk_size={self.chunk_size}), "
+                             f"got {self.max_delay}")
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v
@@ -157,6 +179,11 @@ class FlowPolicy(nn.Module, Policy):
         return self.config.image_size
 
     @property
+    def max_delay(self) -> int:
+        """Longest committed prefix ``infer`` accepts (0: the policy takes none)."""
+        return int(self.config.max_delay)
+
+    @property
     def device(self) -> torch.device:
         return self.action_out.weight.device
 
@@ -198,9 +225,13 @@ class FlowPolicy(nn.Module, Policy):
 
     def velocity(self, prefix: torch.Tensor, prefix_pad: torch.Tensor, x_t: torch.Tensor,
                  t: torch.Tensor) -> torch.Tensor:
-        """v_θ(x_t, t, o): (B, chunk, action_dim) in normalized action units."""
+        """v_θ(x_t, t, o): (B, chunk, action_dim) in normalized action units.
+
+        ``t`` is one flow time per example (B,) or one per action token (B, chunk)."""
         b, c, _ = x_t.shape
-        temb = self.time_emb(t)[:, None, :].expand(b, c, -1)
+        if t.ndim == 1:
+            t = t[:, None].expand(b, c)
+        temb = self.time_emb(t.reshape(-1)).view(b, c, -1)
         a = self.action_mix(torch.cat([self.action_proj(x_t), temb], dim=-1)) + self.action_pos
         h = self.trunk(
             torch.cat([prefix, a], dim=1),
@@ -234,41 +265,89 @@ class FlowPolicy(nn.Module, Policy):
         mask = batch.get("action_mask")
         if mask is not None and tuple(mask.shape) != (b, c):
             raise PolicyInputError(f"action_mask must be ({b}, {c}), got {tuple(mask.shape)}")
-        return images, state, ids, actions, mask
+        delay = batch.get("delay")
+        if delay is not None and tuple(delay.shape) != (b,):
+            raise PolicyInputError(f"delay must be ({b},), got {tuple(delay.shape)}")
+        return images, state, ids, actions, mask, delay
 
     def sample_time(self, n: int, generator: torch.Generator | None) -> torch.Tensor:
         u = torch.rand(n, generator=generator)
         return ((1.0 - u.pow(1.0 / self.config.time_beta)) * 0.999).to(self.device)
 
+    def sample_delay(self, n: int, generator: torch.Generator | None) -> torch.Tensor:
+        """Training delays (n,) drawn from ``config.delay_weights()`` (all 0 without)."""
+        if self.max_delay == 0:
+            return torch.zeros(n, dtype=torch.long, device=self.device)
+        w = torch.tensor(self.config.delay_weights())
+        return torch.multinomial(w, n, replacement=True, generator=generator).to(self.device)
+
     def action_loss(self, batch: Mapping[str, Any],
                     generator: torch.Generator | None = None) -> torch.Tensor:
         """Flow-matching loss of the expert chunk. Random-shift augmentation runs only in
-        ``train()`` mode: a codec trained through a frozen policy should call ``eval()``."""
-        images, state, ids, actions, mask = self._unpack(batch)
+        ``train()`` mode: a codec trained through a frozen policy should call ``eval()``.
+
+        A policy with ``max_delay`` > 0 draws a committed prefix length per example (or
+        takes ``batch['delay']``): those actions are given clean at flow time 1 and left
+        out of the loss."""
+        images, state, ids, actions, mask, delay = self._unpack(batch)
         prefix, pad = self.encode_observation(images, state, ids, augment=self.training,
                                               generator=generator)
         x1 = self.action_norm.normalize(actions)
         x0 = torch.randn(x1.shape, generator=generator).to(x1)
-        t = self.sample_time(x1.shape[0], generator)
-        x_t = t[:, None, None] * x1 + (1.0 - t[:, None, None]) * x0
+        b, c = x1.shape[:2]
+        t = self.sample_time(b, generator)[:, None].expand(b, c)
+        if delay is None:
+            delay = self.sample_delay(b, generator)
+        committed = torch.arange(c, device=x1.device)[None, :] < delay.to(x1.device)[:, None]
+        t = torch.where(committed, torch.ones_like(t), t)
+        x_t = t[..., None] * x1 + (1.0 - t[..., None]) * x0
         err = (self.velocity(prefix, pad, x_t, t) - (x1 - x0)).pow(2).mean(dim=-1)
-        if mask is None:
-            return err.mean()
-        m = mask.to(err.dtype)
+        m = ~committed if mask is None else mask.to(torch.bool) & ~committed
+        m = m.to(err.dtype)
         return (err * m).sum() / m.sum().clamp_min(1.0)
 
     @torch.no_grad()
     def sample(self, images: torch.Tensor, state: torch.Tensor, instruction_ids: torch.Tensor,
-               generator: torch.Generator | None = None) -> torch.Tensor:
-        """Euler-integrate the flow from noise: raw actions (B, chunk, action_dim) in [-1, 1]."""
-        prefix, pad = self.encode_observation(images, state, instruction_ids)
+               generator: torch.Generator | None = None,
+               committed: torch.Tensor | None = None) -> torch.Tensor:
+        """Euler-integrate the flow from noise: raw actions (B, chunk, action_dim) in [-1, 1].
+
+        ``committed`` (B, d, action_dim), raw actions the robot executes before this chunk
+        can arrive, is held clean at flow time 1 in the first d tokens at every step."""
+        obs_tokens, pad = self.encode_observation(images, state, instruction_ids)
         b, c, a = images.shape[0], self.config.chunk_size, self.config.action_dim
-        x = torch.randn((b, c, a), generator=generator).to(prefix)
+        x = torch.randn((b, c, a), generator=generator).to(obs_tokens)
+        d = 0 if committed is None else int(committed.shape[1])
+        if d:
+            clean = self.action_norm.normalize(committed.to(x))
         dt = 1.0 / self.config.flow_steps
         for i in range(self.config.flow_steps):
-            t = torch.full((b,), i * dt, device=prefix.device)
-            x = x + dt * self.velocity(prefix, pad, x, t)
+            t = torch.full((b, c), i * dt, device=x.device)
+            if d:
+                x[:, :d] = clean
+                t[:, :d] = 1.0
+            x = x + dt * self.velocity(obs_tokens, pad, x, t)
+        if d:
+            x[:, :d] = clean
         return self.action_norm.denormalize(x).clamp(-1.0, 1.0)
+
+    def check_committed(self, committed: np.ndarray | None) -> np.ndarray | None:
+        """The observation's committed prefix as (d, action_dim) float32, refused when this
+        policy cannot condition on it (trained without delays, or d > max_delay)."""
+        if committed is None:
+            return None
+        arr = np.asarray(committed, dtype=np.float32)
+        if arr.ndim != 2 or arr.shape[1] != self.config.action_dim:
+            raise PolicyInputError(f"committed actions must be (d, {self.config.action_dim}), "
+                                   f"got {arr.shape}")
+        if len(arr) > self.max_delay:
+            raise PolicyInputError(
+                f"{len(arr)} committed actions but this policy conditions on at most "
+                f"{self.max_delay} (its manifest's max_delay); retrain it with "
+                f"`sparc train policy --max-delay` or send fewer")
+        if not np.all(np.isfinite(arr)):
+            raise PolicyInputError("committed actions are not finite")
+        return arr if len(arr) else None
 
     def infer(self, observation: Observation) -> ActionChunk:
         t0 = time.perf_counter()
@@ -278,11 +357,14 @@ class FlowPolicy(nn.Module, Policy):
         state = torch.as_tensor(np.asarray(observation.state, dtype=np.float32),
                                 device=self.device)[None]
         ids = self.tokenize([observation.instruction])
+        committed = self.check_committed(observation.committed)
+        if committed is not None:
+            committed = torch.from_numpy(committed).to(self.device)[None]
         generator = torch.Generator().manual_seed(self.config.seed)
         was_training = self.training
         self.eval()
         try:
-            actions = self.sample(images, state, ids, generator)[0]
+            actions = self.sample(images, state, ids, generator, committed)[0]
         finally:
             self.train(was_training)
         return ActionChunk(

@@ -75,6 +75,12 @@ class TrainConfig:
     pool: int = field(default=2, metadata={"help": "CNN output pooled to pool x pool tokens"})
     keypoints: int = field(default=32, metadata={
         "help": "spatial-softmax keypoints per camera, as one more token (0: none)"})
+    max_delay: int = field(default=0, metadata={
+        "help": "train the committed-prefix conditioning of real-time chunking for delays "
+                "0..D control steps (0: a lockstep-only policy)"})
+    init: str = field(default="", metadata={
+        "help": "start from this policy checkpoint's weights (architecture and normalization "
+                "from it; --max-delay may add delay conditioning) instead of random"})
 
     def validate(self) -> None:
         for name in ("steps", "batch", "checkpoint_every", "log_every"):
@@ -93,7 +99,7 @@ class TrainConfig:
             chunk_size=self.chunk_size, d_model=self.d_model, n_layers=self.n_layers,
             n_heads=self.n_heads, flow_steps=self.flow_steps, shift_pad=self.shift_pad,
             cnn_channels=tuple(self.cnn_channels), cnn_strides=tuple(self.cnn_strides),
-            pool=self.pool, keypoints=self.keypoints, vocab=vocab,
+            pool=self.pool, keypoints=self.keypoints, vocab=vocab, max_delay=self.max_delay,
         )
 
 
@@ -142,6 +148,30 @@ def _unflatten_optimizer(tensors: dict[str, torch.Tensor], groups: list) -> dict
     return {"state": state, "param_groups": groups}
 
 
+def _init_from(cfg: TrainConfig, data: ChunkData, cameras: tuple[str, ...],
+               image_size: int) -> FlowPolicy:
+    """A policy with ``cfg.init``'s architecture, weights and normalization, and
+    ``cfg.max_delay``: delay conditioning needs no new weights (per-token flow times go
+    through the same time embedding), so a lockstep policy can be fine-tuned into one."""
+    from server.policy.checkpoint import load_policy
+
+    start = load_policy(cfg.init)
+    pcfg = dataclasses.replace(start.config, max_delay=cfg.max_delay)
+    pcfg.validate()
+    if tuple(pcfg.cameras) != tuple(cameras) or pcfg.image_size != image_size:
+        raise CheckpointError(f"--init {cfg.init} reads cameras {list(pcfg.cameras)} at "
+                              f"{pcfg.image_size}²; the data has {list(cameras)} at "
+                              f"{image_size}²")
+    unknown = sorted(set(build_vocab(data.instructions)) - set(pcfg.vocab))
+    if unknown:
+        log.warning("--init %s has no tokens for %s: they read as <unk>", cfg.init, unknown)
+    policy = FlowPolicy(pcfg)
+    policy.load_state_dict(start.state_dict())
+    log.info("initialised from %s (weights %s), max_delay %d", cfg.init,
+             start.weights_hash[:12], cfg.max_delay)
+    return policy
+
+
 class Trainer:
     """Owns the policy, its EMA and optimizer; ``run`` trains up to ``cfg.steps``."""
 
@@ -159,10 +189,13 @@ class Trainer:
                 raise CheckpointError(f"{self.out} already holds checkpoints; pass --resume "
                                       f"to continue or choose another --out")
             torch.manual_seed(cfg.seed)
-            pcfg = cfg.policy_config(build_vocab(data.instructions), cameras, image_size)
-            self.policy = FlowPolicy(pcfg)
-            self.policy.set_normalization(**{k: torch.from_numpy(v) for k, v in
-                                             normalization_stats(data).items()})
+            if cfg.init:
+                self.policy = _init_from(cfg, data, cameras, image_size)
+            else:
+                pcfg = cfg.policy_config(build_vocab(data.instructions), cameras, image_size)
+                self.policy = FlowPolicy(pcfg)
+                self.policy.set_normalization(**{k: torch.from_numpy(v) for k, v in
+                                                 normalization_stats(data).items()})
             self.opt = _optimizer(self.policy, cfg)
             self.ema = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
         self.instruction_ids = self.policy.tokenizer(data.instructions)

@@ -86,3 +86,14 @@ def batch(policy: FlowPolicy, b: int = 4, seed: int = 0) -> dict:
                                            + [INSTRUCTIONS["stack"]] * (b - b // 2)),
         "actions": torch.rand(b, policy.chunk_size, ACTION_DIM, generator=g) * 2 - 1,
     }
+
+
+def fit(policy: FlowPolicy, data: dict, steps: int, lr: float) -> None:
+    """Overfit ``data`` for ``steps`` Adam steps, step k drawing its noise from seed k."""
+    opt = torch.optim.AdamW(policy.parameters(), lr=lr)
+    policy.train()
+    for step in range(steps):
+        loss = policy.action_loss(data, generator=torch.Generator().manual_seed(step))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()

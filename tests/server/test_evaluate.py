@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+import numpy as np
 import pytest
 import torch
 from policy_fixtures import tiny_config
@@ -100,3 +101,57 @@ def test_codec_stream_counters_start_anew_per_task():
     assert len(streams.bits) == len(streams.payload_bytes) == 2 and min(streams.bits) > 0
     streams.reset_counters()
     assert streams.bits == [] and streams.payload_bytes == []
+
+
+class _StepCounter:
+    """The sim's edge in a replay test: records the actions it is given, never succeeds."""
+
+    def __init__(self):
+        self.actions: list[float] = []
+
+    def reset(self, seed):
+        self.actions = []
+
+    def observe(self, with_images=True):
+        from sparc_stream.types import Observation
+
+        return Observation(images={}, state=np.zeros(9, np.float32), instruction="")
+
+    def step(self, action):
+        self.actions.append(float(action[0]))
+
+    def success(self):
+        return False
+
+
+class _NumberedChunks:
+    """Answers call k with actions 100 k + i (i = index in the chunk); keeps what it saw."""
+
+    chunk_size, max_delay = 16, 4
+
+    def __init__(self):
+        self.calls, self.committed = 0, []
+
+    def infer(self, obs):
+        from sparc_stream.types import ActionChunk
+
+        self.committed.append(None if obs.committed is None else obs.committed[:, 0].tolist())
+        actions = np.zeros((16, 7), np.float32)
+        actions[:, 0] = 100 * self.calls + np.arange(16)
+        self.calls += 1
+        return ActionChunk(actions=actions)
+
+
+@pytest.mark.parametrize("delay", [0, 2])
+def test_delayed_replay_executes_the_committed_prefix_then_the_new_chunk(delay):
+    from sim_client.evaluate import run_episode
+
+    env, policy = _StepCounter(), _NumberedChunks()
+    run_episode(env, policy, seed=0, execute=4, max_steps=12, delay=delay, pass_committed=True)
+    if delay == 0:
+        assert env.actions == [0, 1, 2, 3, 100, 101, 102, 103, 200, 201, 202, 203]
+        assert policy.committed == [None, [], []]
+    else:
+        # Step s + i of a chunk observed at step s is its index i; the first chunk is awaited.
+        assert env.actions == [0, 1, 2, 3, 4, 5, 102, 103, 104, 105, 202, 203]
+        assert policy.committed == [None, [4, 5], [104, 105]]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from policy_fixtures import INSTRUCTIONS, batch, observation, tiny_config
+from policy_fixtures import INSTRUCTIONS, batch, fit, observation, tiny_config
 
 from server.policy.base import PolicyInputError
 from server.policy.flow import FlowPolicy
@@ -38,13 +38,7 @@ def test_loss_falls_when_overfitting_a_tiny_batch(policy):
             return float(policy.action_loss(data, generator=fixed.manual_seed(123)))
 
     before = held_out_loss()
-    opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
-    policy.train()
-    for step in range(30):
-        loss = policy.action_loss(data, generator=torch.Generator().manual_seed(step))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    fit(policy, data, steps=30, lr=3e-3)
     after = held_out_loss()
     # Measured: ~0.69x after 30 steps; an untrained or gradient-less model stays at ~1x.
     assert after < 0.8 * before, (before, after)
