@@ -88,9 +88,11 @@ class TemporalMaskSelector(nn.Module):
         logits = self.head(self.norm(x))
         return logits.transpose(1, 2).reshape(b, -1, h, w)
 
-    def gumbel_mask(self, logits: torch.Tensor) -> torch.Tensor:
+    def gumbel_mask(self, logits: torch.Tensor,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
         """Binary straight-through Gumbel-softmax (two-class, logistic noise)."""
-        uniform = torch.rand_like(logits).clamp(1e-6, 1 - 1e-6)
+        uniform = torch.rand(logits.shape, generator=generator, dtype=logits.dtype,
+                             device=logits.device).clamp(1e-6, 1 - 1e-6)
         noise = torch.log(uniform) - torch.log1p(-uniform)
         soft = torch.sigmoid((logits + noise) / self.tau)
         hard = (soft > 0.5).to(soft.dtype)

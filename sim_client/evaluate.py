@@ -182,7 +182,7 @@ def _worker_episode(task: str, seed: int, execute: int, max_steps: int | None, d
     if env is None:
         env = _WORKER["envs"][task] = make_env(task, image_size=policy.image_size, seed=seed)
     if streams is not None:
-        streams.bits, streams.payload_bytes = [], []
+        streams.reset_counters()
     ep = run_episode(env, policy, seed, execute, max_steps or env.horizon, streams,
                      delay=delay, pass_committed=pass_committed)
     return ep, (streams.bits if streams else []), (streams.payload_bytes if streams else [])
@@ -226,7 +226,7 @@ def evaluate_task(task: str, policy, cfg: argparse.Namespace,
     t0 = time.perf_counter()
     episodes: list[Episode] = []
     if streams is not None:
-        streams.bits, streams.payload_bytes = [], []
+        streams.reset_counters()
     if getattr(cfg, "workers", 1) > 1:
         episodes, max_steps = _parallel_episodes(task, cfg, streams)
     else:

@@ -19,7 +19,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "compress": ("codec.cli_compress", "compress one image to a file with any codec"),
     "decompress": ("codec.cli_decompress", "decompress a file written by `sparc compress`"),
     "bench codec": ("codec.bench", "per-component codec latency, memory and bytes (paper Table 2)"),
-    "train codec": ("codec.train_cli", "train the learned codec"),
+    "bench sweep": ("sim_client.sweep", "closed-loop success vs bpp over codec settings "
+                    "(resumable cells, parallel episodes)"),
+    "train codec": ("server.codec_train_cli", "train the learned codec"),
     "train policy": ("server.train_cli", "train the default flow-matching policy"),
     "record": ("sim_client.record", "record scripted-expert demonstrations to robomimic HDF5"),
     "frame": ("sim_client.frame", "render one camera frame of a task to an image file"),

@@ -1,0 +1,190 @@
+"""`sparc bench sweep`: closed-loop success against bits, for many codec settings.
+
+    sparc bench sweep --codec raw --codec h264:crf=46 --codec sparc:model=codec/zoo/sparc-q1.safetensors \\
+        --task all --episodes 30 --workers 2 --out results/sweep
+
+A cell is one (codec setting, task): ``--episodes`` held-out seeds from ``--seed``,
+lockstep (or ``--delay``), every transmitted frame of every episode coded as
+the stream sends it (one observation per executed chunk), with the policy's
+``sparc eval`` protocol. Each finished cell is written to its own JSON file at
+once, so an interrupted sweep resumes where it stopped (a cell measured with
+another policy, seed range or protocol is measured again). At the end the
+cells are gathered into ``sweep.json``, ``sweep.csv`` and a success-vs-bpp plot
+per task (log x), one line per codec family.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import pathlib
+import re
+import sys
+import time
+from typing import Any
+
+from server import DEFAULT_POLICY
+from sim_client.evaluate import EvalError, _tasks, evaluate_task, parse_codec_options
+
+log = logging.getLogger(__name__)
+
+
+def parse_codec(spec: str) -> tuple[str | None, dict[str, Any]]:
+    """``"h264:crf=46,gop=8"`` -> ("h264", {"crf": 46, "gop": 8}); ``"none"``: no codec."""
+    name, _, rest = spec.partition(":")
+    if not name:
+        raise EvalError(f"--codec {spec!r}: no codec name")
+    options = parse_codec_options([kv for kv in rest.split(",") if kv]) if rest else {}
+    return (None if name == "none" else name), options
+
+
+def family(spec: str) -> str:
+    """The line a setting belongs to in the plot: the codec, or the zoo model's ladder."""
+    name, options = parse_codec(spec)
+    model = str(options.get("model", ""))
+    if model:
+        stem = pathlib.Path(model).stem
+        return re.sub(r"-q\d+$", "", stem)
+    return name or "none"
+
+
+def slug(spec: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._=-]+", "_", spec).strip("_") or "none"
+
+
+def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str) -> dict[str, Any]:
+    return {"codec": spec, "policy_weights_hash": policy_hash, "seed": args.seed,
+            "episodes": args.episodes, "execute": args.execute, "delay": args.delay,
+            "committed": args.committed, "max_steps": args.max_steps}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--codec", action="append", default=[], metavar="NAME[:K=V,...]",
+                        help="a codec setting, repeatable (none = frames untouched; "
+                             "learned models by model=PATH)")
+    parser.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy checkpoint")
+    parser.add_argument("--task", default="all", help="lift, stack, pickplacecan, a list, all")
+    parser.add_argument("--episodes", type=int, default=30, help="seeds per cell")
+    parser.add_argument("--seed", type=int, default=42, help="first held-out seed")
+    parser.add_argument("--execute", type=int, default=8, help="actions run per chunk")
+    parser.add_argument("--delay", type=int, default=0, help="replayed chunk delay (steps)")
+    parser.add_argument("--committed", choices=("auto", "pass", "drop"), default="auto",
+                        help="with --delay: give the policy its committed actions")
+    parser.add_argument("--max-steps", type=int, default=0, help="0: the task's horizon")
+    parser.add_argument("--workers", type=int, default=2, help="parallel episode processes")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("results/sweep"),
+                        help="one JSON per cell here, plus sweep.json/.csv/.png")
+
+
+def run_cell(args: argparse.Namespace, policy, spec: str, task: str) -> dict[str, Any]:
+    from sim_client.evaluate import CodecStreams
+
+    name, options = parse_codec(spec)
+    streams = CodecStreams(name, options, policy.cameras) if name else None
+    return evaluate_task(task, policy, args, streams)
+
+
+def gather(out: pathlib.Path, specs: list[str], tasks: list[str]) -> list[dict[str, Any]]:
+    rows = []
+    for spec in specs:
+        for task in tasks:
+            path = out / slug(spec) / f"{task}.json"
+            if not path.exists():
+                continue
+            cell = json.loads(path.read_text())
+            r = cell["result"]
+            rows.append({"codec": spec, "family": family(spec), "task": task,
+                         "successes": r["successes"], "episodes": r["episodes"],
+                         "success_rate": r["success_rate"], "wilson_lo": r["wilson95"][0],
+                         "wilson_hi": r["wilson95"][1], "mean_bpp": r.get("mean_bpp"),
+                         "mean_payload_bytes": r.get("mean_payload_bytes"),
+                         "wall_s": r["wall_s"]})
+    return rows
+
+
+def plot(rows: list[dict[str, Any]], path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({r["task"] for r in rows})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        by_family: dict[str, list] = {}
+        for r in rows:
+            if r["task"] == task and r["mean_bpp"]:
+                by_family.setdefault(r["family"], []).append(r)
+        for fam, pts in sorted(by_family.items()):
+            pts.sort(key=lambda r: r["mean_bpp"])
+            x = [p["mean_bpp"] for p in pts]
+            y = [100 * p["success_rate"] for p in pts]
+            err = [[100 * (p["success_rate"] - p["wilson_lo"]) for p in pts],
+                   [100 * (p["wilson_hi"] - p["success_rate"]) for p in pts]]
+            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=fam)
+        ax.set_xscale("log")
+        ax.set_xlabel("bits per pixel (y + z, all transmitted frames)")
+        ax.set_ylabel("success rate (%)")
+        ax.set_ylim(-5, 105)
+        ax.set_title(task)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from server.policy import load_policy
+
+    if not args.codec:
+        raise EvalError("give at least one --codec (e.g. --codec none --codec h264:crf=46)")
+    tasks = _tasks(args.task)
+    specs = list(dict.fromkeys(args.codec))
+    for spec in specs:
+        parse_codec(spec)
+    torch.set_num_threads(max(1, args.threads))
+    policy = load_policy(args.policy)
+    max_delay = getattr(policy, "max_delay", 0)
+    args.pass_committed = args.delay > 0 and (
+        args.committed == "pass" or (args.committed == "auto" and args.delay <= max_delay))
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0, measured = time.perf_counter(), 0
+    for spec in specs:
+        for task in tasks:
+            path = args.out / slug(spec) / f"{task}.json"
+            key = _cell_key(args, policy.weights_hash, spec)
+            if path.exists() and json.loads(path.read_text()).get("key") == key:
+                log.info("cell %s / %s: done before, kept", spec, task)
+                continue
+            result = run_cell(args, policy, spec, task)
+            measured += result["episodes"]
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps({"key": key, "task": task, "result": result}, indent=1))
+            tmp.replace(path)
+            print(f"{spec:<48} {task:<13} {result['successes']:>3}/{result['episodes']:<3} "
+                  f"bpp {result.get('mean_bpp') or 0:.4f}", flush=True)
+    wall = time.perf_counter() - t0
+    rows = gather(args.out, specs, tasks)
+    summary = {"policy": str(args.policy), "policy_weights_hash": policy.weights_hash,
+               "argv": [pathlib.Path(sys.argv[0]).name, *sys.argv[1:]],
+               "wall_s_this_run": round(wall, 1), "episodes_this_run": measured,
+               "episodes_per_minute": round(60 * measured / wall, 2) if measured else None,
+               "workers": args.workers, "rows": rows}
+    (args.out / "sweep.json").write_text(json.dumps(summary, indent=2) + "\n")
+    with (args.out / "sweep.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["codec"])
+        w.writeheader()
+        w.writerows(rows)
+    if rows:
+        plot(rows, args.out / "sweep.png")
+    print(f"{measured} episodes in {wall:.0f} s"
+          + (f" ({60 * measured / wall:.1f}/min)" if measured else "")
+          + f"; {args.out}/sweep.json, .csv, .png")
+    return 0

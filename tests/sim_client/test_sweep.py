@@ -1,0 +1,45 @@
+"""`sparc bench sweep`: codec specs, families, and gathering finished cells (no sim)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from sim_client.evaluate import EvalError
+from sim_client.sweep import family, gather, parse_codec, plot, slug
+
+
+def test_codec_specs_parse_into_a_name_and_yaml_options():
+    assert parse_codec("h264:crf=46,gop=8") == ("h264", {"crf": 46, "gop": 8})
+    assert parse_codec("none") == (None, {})
+    assert parse_codec("sparc:model=codec/zoo/sparc-q2.safetensors") == (
+        "sparc", {"model": "codec/zoo/sparc-q2.safetensors"})
+    with pytest.raises(EvalError):
+        parse_codec(":crf=3")
+    with pytest.raises(EvalError):
+        parse_codec("jpeg:quality")
+
+
+def test_ladder_points_share_a_family_and_settings_a_file_name():
+    assert family("sparc:model=codec/zoo/sparc-q1.safetensors") == "sparc"
+    assert family("sparc:model=codec/zoo/sparc-q3.safetensors") == "sparc"
+    assert family("hyperprior") == "hyperprior"
+    assert family("jpeg:quality=5") == "jpeg"
+    assert slug("sparc:model=codec/zoo/sparc-q1.safetensors") == \
+        "sparc_model=codec_zoo_sparc-q1.safetensors"
+
+
+def test_finished_cells_are_gathered_and_plotted(tmp_path):
+    for spec, k, bpp in (("jpeg:quality=5", 15, 0.57), ("h264:crf=46", 17, 0.032)):
+        cell = tmp_path / slug(spec) / "pickplacecan.json"
+        cell.parent.mkdir(parents=True)
+        cell.write_text(json.dumps({"key": {}, "result": {
+            "successes": k, "episodes": 20, "success_rate": k / 20, "wilson95": [0.5, 0.9],
+            "mean_bpp": bpp, "mean_payload_bytes": 100.0, "wall_s": 1.0}}))
+    rows = gather(tmp_path, ["jpeg:quality=5", "h264:crf=46", "webp:quality=1"],
+                  ["pickplacecan", "lift"])
+    assert [(r["codec"], r["successes"]) for r in rows] == [("jpeg:quality=5", 15),
+                                                             ("h264:crf=46", 17)]
+    plot(rows, tmp_path / "sweep.png")
+    assert (tmp_path / "sweep.png").stat().st_size > 1000
