@@ -28,7 +28,10 @@ The contract between robot, edge and server (the sim client codes against it too
   configured task and instruction, so a server can run on cameras alone.
 
 Bad input on any topic (raw, obs, control) is rejected with a logged reason and a
-``rejected.<topic>.<reason>`` counter; the daemon keeps serving. The edge
+``rejected.<topic>.<reason>`` counter; the daemon keeps serving. An encoder error of
+any type drops that frame (``encode_errors.<cam>``; one no typed handler expects is
+also logged with its traceback and counted as ``errors.encode.<reason>``) and the
+camera's next frame is a refresh frame. The edge
 declares the liveliness token ``sparc/<robot>/alive/edge`` and publishes its
 telemetry on ``sparc/<robot>/telemetry``.
 """
@@ -50,7 +53,13 @@ from edge.sources import OpenCVSource, SourceError
 from sparc_stream import keys, session, wire
 from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_from_args
 from sparc_stream.daemon_config import EdgeConfig
-from sparc_stream.runtime import Supervisor, handle_signals, reject, set_torch_threads
+from sparc_stream.runtime import (
+    Supervisor,
+    handle_signals,
+    reject,
+    set_torch_threads,
+    unexpected,
+)
 from sparc_stream.session import MessagePublisher, SessionError
 from sparc_stream.telemetry import Metrics
 from sparc_stream.types import STATE_DIM
@@ -239,9 +248,12 @@ class EdgeDaemon:
         t0 = time.perf_counter()
         try:
             frame = enc.encode(image, state)
-        except CodecError as e:
+        except Exception as e:  # noqa: BLE001  the message boundary: logged, counted, dropped
             n = m.count(f"encode_errors.{cam}")
-            if n <= 10 or n % 1000 == 0:
+            if not isinstance(e, CodecError):  # a library's own error: counted by its type too
+                unexpected(m, "encode", f"robot {self.cfg.robot} camera {cam} obs "
+                           f"{job.obs.seq}", e)
+            elif n <= 10 or n % 1000 == 0:
                 log.warning("camera %s: frame of obs %d not encoded (%d so far): %s", cam,
                             job.obs.seq, n, e)
             with self._lock:

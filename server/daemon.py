@@ -28,14 +28,19 @@ See ``edge/daemon.py`` for the contract between robot, edge and server. Here:
   or weights is refused (``refused.model_mismatch.<cam>``), the reason logged
   once per ``--mismatch-log-every``.
 * Bad input on every topic (obs, frame) is rejected with a logged reason and a
-  ``rejected.<topic>.<reason>`` counter. The server declares the liveliness
-  token ``sparc/<robot>/alive/server`` and publishes telemetry periodically.
+  ``rejected.<topic>.<reason>`` counter; frames and observations over the deployment's
+  limits (``--max-image-side``, ``--max-payload-bytes``) are refused before anything
+  is decoded, and the decode thread's inbox holds at most ``--inbox-bytes``. An error
+  no typed handler expects (a library's RuntimeError inside a decoder or the policy)
+  is caught at that message's boundary, logged with robot, camera and seq, counted
+  (``errors.<stage>.<reason>``) and the message dropped: the daemon serves on. The
+  server declares the liveliness token ``sparc/<robot>/alive/server`` and publishes
+  telemetry periodically.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 
@@ -56,17 +61,24 @@ from server.serving import LatestSlot, check_cameras, load_serving_policy
 from sparc_stream import keys, session, wire
 from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_from_args
 from sparc_stream.daemon_config import ServerConfig
-from sparc_stream.runtime import Supervisor, handle_signals, reject, set_torch_threads
+from sparc_stream.inbox import ByteInbox, approx_bytes
+from sparc_stream.runtime import (
+    Supervisor,
+    handle_signals,
+    reject,
+    set_torch_threads,
+    unexpected,
+)
 from sparc_stream.session import MessagePublisher, SessionError
 from sparc_stream.telemetry import Metrics
 from sparc_stream.types import STATE_DIM, Observation
 
 log = logging.getLogger(__name__)
 
-INBOX = 256  # messages between the Zenoh callbacks and the decode thread
 EXPIRE_EVERY_S = 0.1
 STREAM_ERRORS = ((StreamGap, "stream_gap"), (StateMismatch, "state_mismatch"),
-                 (CorruptPayload, "corrupt"), (CodecError, "codec_error"))
+                 (CorruptPayload, "corrupt"), (CodecError, "codec_error"),
+                 (Exception, "unexpected"))
 
 
 class ServerDaemon:
@@ -81,7 +93,7 @@ class ServerDaemon:
         self._session = zsession
         self._decoders = decoders
         self._assembler = Assembler(cfg.cameras, cfg.max_obs_age_s)
-        self._inbox: queue.Queue[tuple] = queue.Queue(maxsize=INBOX)
+        self._inbox = ByteInbox(cfg.inbox_bytes)  # (kind, payload) from the Zenoh callbacks
         self._slot = LatestSlot()
         self._broken: dict[str, str] = {}  # camera -> why, until its next refresh frame
         self._asked: dict[str, float] = {}  # camera -> perf_counter of the last refresh request
@@ -122,18 +134,26 @@ class ServerDaemon:
         got = session.decode_sample(str(sample.key_expr), data, self.metrics)
         if got is not None:
             frame, key = got
-            self.on_frame(frame, key, Arrival(frame, received_ns, received, len(data)))
+            session.guarded(self.metrics, "frame", str(sample.key_expr), self.on_frame, frame,
+                            key, Arrival(frame, received_ns, received, len(data)))
 
     def on_frame(self, frame: wire.Frame, key: keys.Key, arrival: Arrival) -> None:
-        where = keys.frame(key.robot, key.camera)
-        if key.camera not in self.cfg.cameras:
+        where, cfg = keys.frame(key.robot, key.camera), self.cfg
+        if max(frame.height, frame.width) > cfg.max_image_side:
+            reject(self.metrics, "frame", "size", where, f"frame {frame.seq} is "
+                   f"{frame.height}x{frame.width}, over --max-image-side {cfg.max_image_side}")
+        elif len(frame.payload) > cfg.max_payload_bytes:
+            reject(self.metrics, "frame", "oversized", where, f"frame {frame.seq} carries "
+                   f"{len(frame.payload)} payload bytes, over --max-payload-bytes "
+                   f"{cfg.max_payload_bytes}")
+        elif key.camera not in self.cfg.cameras:
             reject(self.metrics, "frame", "camera", where,
                    f"camera {key.camera!r} is not one of this server's {list(self.cfg.cameras)}")
         elif frame.obs_seq < 0:
             reject(self.metrics, "frame", "field", where,
                    f"frame {frame.seq} names no observation (obs_seq={frame.obs_seq})")
         else:
-            self._hand_over(("frame", key.camera, arrival))
+            self._hand_over(("frame", key.camera, arrival), arrival.wire_bytes)
 
     def on_obs(self, obs: wire.Obs, key: keys.Key) -> None:
         where = keys.obs(key.robot)
@@ -148,13 +168,14 @@ class ServerDaemon:
         elif obs.state.shape != (STATE_DIM,):
             reject(self.metrics, "obs", "state", where, f"obs {obs.seq} has a state of "
                    f"{obs.state.shape[0]} entries, expected {STATE_DIM}")
+        elif max(obs.height, obs.width) > self.cfg.max_image_side:
+            reject(self.metrics, "obs", "size", where, f"obs {obs.seq} is {obs.height}x"
+                   f"{obs.width}, over --max-image-side {self.cfg.max_image_side}")
         else:
-            self._hand_over(("obs", obs, time.perf_counter()))
+            self._hand_over(("obs", obs, time.perf_counter()), approx_bytes(obs))
 
-    def _hand_over(self, item: tuple) -> None:
-        try:
-            self._inbox.put_nowait(item)
-        except queue.Full:
+    def _hand_over(self, item: tuple, nbytes: int) -> None:
+        if self._inbox.put(item, nbytes):
             # The decoder is far behind; a dropped frame shows up as a gap and a refresh.
             self.metrics.drop(f"inbox.{item[0]}")
 
@@ -163,10 +184,7 @@ class ServerDaemon:
     def _decode_loop(self, stop: threading.Event) -> None:
         next_expire = time.perf_counter()
         while not stop.is_set():
-            try:
-                item = self._inbox.get(timeout=EXPIRE_EVERY_S)
-            except queue.Empty:
-                item = None
+            item = self._inbox.get(timeout=EXPIRE_EVERY_S)
             if item is not None and item[0] == "obs":
                 self._assembler.add_obs(item[1], item[2])
             elif item is not None:
@@ -203,6 +221,12 @@ class ServerDaemon:
         except CodecError as e:
             self._stream_error(cam, frame, e)
             return
+        except Exception as e:  # noqa: BLE001  the message boundary: logged, counted, dropped
+            unexpected(self.metrics, "decode", f"robot {self.cfg.robot} camera {cam} frame "
+                       f"{frame.seq} (obs {frame.obs_seq})", e)
+            self._decoders[cam].reset()  # its state is unknown now: start afresh at a refresh
+            self._stream_error(cam, frame, e)
+            return
         decode_ms = (time.perf_counter() - t0) * 1e3
         if self._broken.pop(cam, None) is not None:
             self.metrics.count(f"resumed.{cam}")
@@ -235,7 +259,7 @@ class ServerDaemon:
         m.observe("latent_bytes", frame.latent_bytes)
         return out
 
-    def _stream_error(self, cam: str, frame: wire.Frame, e: CodecError) -> None:
+    def _stream_error(self, cam: str, frame: wire.Frame, e: Exception) -> None:
         kind = next(name for cls, name in STREAM_ERRORS if isinstance(e, cls))
         self.metrics.count(f"decode_errors.{cam}.{kind}")
         if kind == "stream_gap":
@@ -317,6 +341,9 @@ class ServerDaemon:
             n = m.count(f"policy_errors.{type(e).__name__}")
             if n <= 10 or n % 1000 == 0:
                 log.error("obs %d: no actions (%d so far): %s", obs.seq, n, e)
+            return
+        except Exception as e:  # noqa: BLE001  the message boundary: logged, counted, dropped
+            unexpected(m, "policy", f"robot {self.cfg.robot} obs {obs.seq}", e)
             return
         self._actions_pub.put(msg)
         for name in ("assemble_ms", "queue_wait_ms", "policy_ms", "server_ms",

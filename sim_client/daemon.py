@@ -315,7 +315,8 @@ def main(cfg: SimConfig, stop: threading.Event | None = None, env=None,
             recorder = SimRecorder(cfg.rerun, cfg.robot)
         with open_session(cfg.zenoh) as zs:
             link = RobotLink(zs, cfg.robot, cfg.cameras, cfg.image_height * cfg.image_width * 3,
-                             metrics, use_shm=cfg.zenoh.shared_memory)
+                             metrics, use_shm=cfg.zenoh.shared_memory,
+                             inbox_bytes=cfg.actions_inbox_bytes)
             if ready is not None:
                 ready.set()
             try:

@@ -16,7 +16,6 @@ the other ends never mistake its new observations for old ones.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections.abc import Iterable
@@ -25,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sparc_stream import keys, session, wire
+from sparc_stream.inbox import ByteInbox, approx_bytes
 from sparc_stream.session import MessagePublisher
 from sparc_stream.telemetry import Metrics
 
@@ -58,12 +58,13 @@ class RobotLink:
     """Publishers for raw frames, observations and telemetry; a subscriber for actions."""
 
     def __init__(self, zsession, robot: str, cameras: Iterable[str], frame_bytes: int,
-                 metrics: Metrics, use_shm: bool = True) -> None:
+                 metrics: Metrics, use_shm: bool = True, inbox_bytes: int = 4 * 2**20) -> None:
         self.robot = robot
         self.cameras = tuple(cameras)
         self._session = zsession
         self._metrics = metrics
-        self._inbox: queue.Queue[Answer] = queue.Queue()
+        # Bounded in bytes, whatever a peer sends; the oldest chunk is the one to lose.
+        self._inbox = ByteInbox(inbox_bytes, drop="oldest")
         self._seq_lock = threading.Lock()
         self._next_seq = time.time_ns() // 1000
         self._raw = {c: session.raw_publisher(zsession, robot, c, metrics, frame_bytes,
@@ -106,22 +107,16 @@ class RobotLink:
 
     def _on_actions(self, msg: wire.Message, key: keys.Key) -> None:
         # Zenoh's thread: only hand over; the control loop decides what the chunk is worth.
-        self._inbox.put(Answer(msg, time.perf_counter()))  # type: ignore[arg-type]
+        dropped = self._inbox.put(Answer(msg, time.perf_counter()), approx_bytes(msg))
+        if dropped:
+            self._metrics.drop("inbox.actions", dropped)
 
     def answers(self) -> list[Answer]:
         """Every chunk received since the last call, oldest first (never blocks)."""
-        out = []
-        while True:
-            try:
-                out.append(self._inbox.get_nowait())
-            except queue.Empty:
-                return out
+        return self._inbox.get_all()
 
     def wait_answer(self, timeout: float) -> Answer | None:
-        try:
-            return self._inbox.get(timeout=max(0.0, timeout))
-        except queue.Empty:
-            return None
+        return self._inbox.get(timeout)
 
     # ------------------------------------------------------------ peers
 

@@ -18,7 +18,7 @@ import socket
 from dataclasses import dataclass, field
 from typing import Any
 
-from sparc_stream import keys
+from sparc_stream import keys, wire
 from sparc_stream.config import ConfigError
 from sparc_stream.session import ZenohConfig
 from sparc_stream.types import CAMERAS
@@ -167,6 +167,13 @@ class ServerConfig:
     refresh_interval_s: float = _opt(0.25, "while a camera stream is broken (gap, desync, "
                                      "corrupt frame), ask the edge for a refresh at most this "
                                      "often")
+    max_image_side: int = _opt(2048, "refuse frames and observations taller or wider than this "
+                               "many pixels, before anything is decoded")
+    max_payload_bytes: int = _opt(4 * 2**20, "refuse frames whose codec payload is larger than "
+                                  "this many bytes, before anything is decoded")
+    inbox_bytes: int = _opt(64 * 2**20, "bytes of frames and observations waiting for the "
+                            "decode thread at most; beyond it new ones are dropped "
+                            "(dropped.inbox.<topic>)")
     mismatch_log_every: int = _opt(100, "log one in this many refused frames of another codec, "
                                    "model or weights (all are counted)")
     rerun: str = _opt("", "record decoded frames, masks, bit allocation and latency to this "
@@ -179,6 +186,15 @@ class ServerConfig:
         _check_codec(self)
         _positive("max_obs_age_s", self.max_obs_age_s)
         _positive("refresh_interval_s", self.refresh_interval_s)
+        if not 0 < self.max_image_side <= wire.MAX_IMAGE_SIDE:
+            raise ConfigError(f"max_image_side={self.max_image_side} is not in "
+                              f"1..{wire.MAX_IMAGE_SIDE}")
+        if not 0 < self.max_payload_bytes <= wire.MAX_ARRAY_BYTES:
+            raise ConfigError(f"max_payload_bytes={self.max_payload_bytes} is not in "
+                              f"1..{wire.MAX_ARRAY_BYTES}")
+        if self.inbox_bytes < self.max_payload_bytes:
+            raise ConfigError(f"inbox_bytes={self.inbox_bytes} must hold at least one frame "
+                              f"(max_payload_bytes={self.max_payload_bytes})")
         if self.mismatch_log_every < 1:
             raise ConfigError(f"mismatch_log_every={self.mismatch_log_every} must be at least 1")
         if self.rerun and not self.rerun.endswith(".rrd"):
@@ -219,6 +235,9 @@ class SimConfig:
                                      "counting a timeout and publishing the observation again")
     obs_timeout_s: float = _opt(2.0, "in real time, seconds after which an unanswered "
                                 "observation no longer blocks asking for a new one")
+    actions_inbox_bytes: int = _opt(4 * 2**20, "bytes of action chunks waiting for the control "
+                                    "loop at most; beyond it the oldest are dropped "
+                                    "(dropped.inbox.actions)")
     wait_for: tuple[str, ...] = _opt(("edge", "server"), "liveliness roles "
                                      "(sparc/<robot>/alive/<role>) that must be up before the "
                                      "first episode (empty: start at once)")
@@ -250,6 +269,9 @@ class SimConfig:
         _positive("lockstep_timeout_s", self.lockstep_timeout_s)
         _positive("obs_timeout_s", self.obs_timeout_s)
         _positive("startup_timeout_s", self.startup_timeout_s)
+        if self.actions_inbox_bytes < wire.MAX_CHUNK * 64:
+            raise ConfigError(f"actions_inbox_bytes={self.actions_inbox_bytes} is under "
+                              f"{wire.MAX_CHUNK * 64}, too small for one chunk")
         try:
             for role in self.wait_for:
                 keys.check_name(role, "wait_for role")

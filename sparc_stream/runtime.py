@@ -76,6 +76,27 @@ def reject(metrics: Metrics, topic: str, reason: str, key: str, why: str) -> Non
         log.warning("rejected message on %s (%s, %d so far): %s", key, reason, n, why)
 
 
+def error_reason(e: BaseException) -> str:
+    """A counter tag for an exception: its type, prefixed by its package unless built in."""
+    root = type(e).__module__.split(".")[0]
+    name = type(e).__name__
+    return name if root == "builtins" else f"{root}_{name}"
+
+
+def unexpected(metrics: Metrics, stage: str, what: str, e: Exception) -> int:
+    """Count and log an error no typed handler expected, caught at a message boundary.
+
+    ``what`` names the message (robot, camera, seq); the caller drops it and serves
+    on. Counted as ``errors.<stage>.<reason>``; the first few logs carry the traceback.
+    """
+    reason = error_reason(e)
+    n = metrics.count(f"errors.{stage}.{reason}")
+    if n <= 10 or n % 1000 == 0:
+        log.error("%s: %s dropped after an unexpected %s (%d so far): %s", stage, what, reason,
+                  n, e, exc_info=n <= 3)
+    return n
+
+
 def set_torch_threads(threads: int) -> None:
     """Cap torch's CPU threads if a learned codec brought torch in (classical ones do not)."""
     torch = sys.modules.get("torch")

@@ -30,6 +30,7 @@ import zenoh
 
 from sparc_stream import keys, wire
 from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_from_args
+from sparc_stream.runtime import unexpected
 from sparc_stream.telemetry import Metrics
 
 try:
@@ -315,11 +316,25 @@ def subscribe(session: zenoh.Session, key_expr: str,
     """
 
     def callback(sample: zenoh.Sample) -> None:
-        got = decode_sample(str(sample.key_expr), sample.payload.to_bytes(), metrics)
+        key = str(sample.key_expr)
+        got = decode_sample(key, sample.payload.to_bytes(), metrics)
         if got is not None:
-            on_message(*got)
+            guarded(metrics, got[1].kind, key, on_message, *got)
 
     return session.declare_subscriber(key_expr, callback)
+
+
+def guarded(metrics: Metrics, kind: str, key: str, handler: Callable[..., None],
+            *args: Any) -> None:
+    """Run a message handler on a Zenoh thread; an error it did not expect drops the message.
+
+    Counted as ``errors.callback_<kind>.<reason>`` and logged with the key; the
+    subscriber keeps serving.
+    """
+    try:
+        handler(*args)
+    except Exception as e:  # noqa: BLE001  the message boundary: logged, counted, dropped
+        unexpected(metrics, f"callback_{kind}", f"message on {key}", e)
 
 
 # ------------------------------------------------------------------ liveliness

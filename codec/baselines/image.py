@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from codec.api import CodecError, CorruptPayload, StreamDecoder, StreamEncoder, check_image
+from codec.baselines import headers
 from codec.baselines.common import classical_frame, int_option, ms_since
 from sparc_stream.wire import Frame
 
@@ -96,11 +97,23 @@ class _OpenCVEncoder(_StatelessEncoder):
 
 
 class _OpenCVDecoder(_StatelessDecoder):
+    """``header_size`` reads the size the payload declares (``codec.baselines.headers``)."""
+
+    header_size = staticmethod(headers.jpeg_size)
+
     def _from_bytes(self, payload: bytes, height: int, width: int) -> np.ndarray:
         if not payload:
             raise CorruptPayload(f"{self.codec_id}: empty payload")
-        # imdecode returns None on truncated or garbage bytes (it logs OpenCV's reason).
-        bgr = cv2.imdecode(np.frombuffer(payload, dtype=np.uint8), cv2.IMREAD_COLOR)
+        # Before imdecode allocates anything: the bitstream must declare the header's size.
+        declared = self.header_size(payload)
+        if declared != (height, width):
+            raise CorruptPayload(f"{self.codec_id}: payload declares {declared[0]}x{declared[1]}, "
+                                 f"frame header says {height}x{width}")
+        try:
+            # imdecode returns None on truncated or garbage bytes (it logs OpenCV's reason).
+            bgr = cv2.imdecode(np.frombuffer(payload, dtype=np.uint8), cv2.IMREAD_COLOR)
+        except cv2.error as e:  # OpenCV's own guards (pixel limit, bad tables)
+            raise CorruptPayload(f"{self.codec_id}: OpenCV refused the payload: {e}") from e
         if bgr is None:
             raise CorruptPayload(f"{self.codec_id}: {len(payload)} payload bytes do not decode "
                                  "(truncated or not this format)")
@@ -121,6 +134,7 @@ class PngEncoder(_OpenCVEncoder):
 
 class PngDecoder(_OpenCVDecoder):
     codec_id = "png"
+    header_size = staticmethod(headers.png_size)
 
 
 class JpegEncoder(_OpenCVEncoder):
@@ -137,6 +151,7 @@ class JpegEncoder(_OpenCVEncoder):
 
 class JpegDecoder(_OpenCVDecoder):
     codec_id = "jpeg"
+    header_size = staticmethod(headers.jpeg_size)
 
 
 class WebpEncoder(_OpenCVEncoder):
@@ -153,6 +168,7 @@ class WebpEncoder(_OpenCVEncoder):
 
 class WebpDecoder(_OpenCVDecoder):
     codec_id = "webp"
+    header_size = staticmethod(headers.webp_size)
 
 
 class Jp2Encoder(_OpenCVEncoder):
@@ -173,3 +189,4 @@ class Jp2Encoder(_OpenCVEncoder):
 
 class Jp2Decoder(_OpenCVDecoder):
     codec_id = "jp2"
+    header_size = staticmethod(headers.jp2_size)

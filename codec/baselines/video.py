@@ -37,6 +37,7 @@ from codec.api import (
     StreamEncoder,
     check_image,
 )
+from codec.baselines import headers
 from codec.baselines.common import BadOption, classical_frame, int_option, ms_since
 from sparc_stream.wire import Frame
 
@@ -164,6 +165,7 @@ class _VideoDecoder(StreamDecoder):
     """One FFmpeg decoder session per stream, single-threaded so it holds no frame back."""
 
     decoder_name = ""
+    sps_sizes = staticmethod(headers.h264_sizes)  # what each SPS in a packet declares
 
     def __init__(self) -> None:
         super().__init__()
@@ -186,6 +188,7 @@ class _VideoDecoder(StreamDecoder):
     def decode(self, frame: Frame, state: np.ndarray | None = None) -> np.ndarray:
         self.check_frame(frame)
         chain = self._check_chain(frame)
+        self._check_size(frame)
         t0 = time.perf_counter()
         try:
             pictures = self._ctx.decode(av.Packet(frame.payload))
@@ -216,6 +219,17 @@ class _VideoDecoder(StreamDecoder):
         raise StateMismatch(f"{self.codec_id}: frame {frame.seq} checksum {chain:#010x} != "
                             f"{frame.state_checksum:#010x}: payload damaged or decoder state "
                             "diverged; a key frame is needed")
+
+    def _check_size(self, frame: Frame) -> None:
+        # A parameter set sizes the decoder's picture buffers: read it before FFmpeg does.
+        try:
+            sizes = self.sps_sizes(frame.payload)
+        except CorruptPayload as e:
+            self._corrupt(frame, str(e))
+        for h, w in sizes:
+            if (h, w) != (frame.height, frame.width):
+                self._corrupt(frame, f"its parameter set declares {h}x{w}, the header says "
+                                     f"{frame.height}x{frame.width}")
 
     def _corrupt(self, frame: Frame, why: str) -> NoReturn:
         # The reference pictures are now unknown: forget them so the next P-frame
@@ -259,3 +273,4 @@ class H265Encoder(_VideoEncoder):
 class H265Decoder(_VideoDecoder):
     codec_id = "h265"
     decoder_name = "hevc"
+    sps_sizes = staticmethod(headers.hevc_sizes)

@@ -2,7 +2,8 @@
 
 Covers what the robot -> edge -> server tests do not: the OpenCV source with and
 without a robot state source, a refresh request turning the next frame into a
-refresh frame, start-up errors, the command line and its signals.
+refresh frame, an encoder error of any type dropping one frame, start-up errors, the
+command line and its signals.
 """
 
 from __future__ import annotations
@@ -20,12 +21,13 @@ import numpy as np
 import pytest
 
 from codec.baselines.synthetic import synthetic_frame
-from codec.registry import make_decoder
-from edge.daemon import main
+from codec.registry import make_decoder, make_encoder
+from edge.daemon import EdgeDaemon, main
 from edge.sources import to_rgb
 from sparc_stream import cli, keys, session, wire
 from sparc_stream.daemon_config import EdgeConfig
-from sparc_stream.session import ZenohConfig
+from sparc_stream.runtime import Supervisor
+from sparc_stream.session import MessagePublisher, ZenohConfig
 from sparc_stream.telemetry import Metrics
 
 ROBOT, CAM, SIZE = "robot0", "agentview", 32
@@ -180,6 +182,57 @@ def test_a_refresh_request_makes_the_next_frame_a_refresh_frame():
         time.sleep(0.2)
         assert [step(s).refresh for s in range(3, 5)] == [True, False]
         assert edge.close() == 0
+
+
+class Crashing:
+    """A real H.264 encoder that raises what PyAV might on chosen observations' frames."""
+
+    def __init__(self, inner, fail_at: int) -> None:
+        self.inner, self.fail_at, self.calls = inner, fail_at, 0
+        self.codec_id, self.model_id, self.weights_hash = "h264", "", ""
+
+    def encode(self, image, state=None):
+        self.calls += 1
+        if self.calls == self.fail_at:
+            raise RuntimeError("avcodec_send_frame failed")
+        return self.inner.encode(image, state)
+
+    def request_refresh(self) -> None:
+        self.inner.request_refresh()
+
+
+def test_an_untyped_encoder_error_drops_the_frame_and_the_next_is_a_refresh():
+    cfg = EdgeConfig(robot=ROBOT, cameras=(CAM,), image_height=SIZE, image_width=SIZE,
+                     codec="h264", zenoh=local(listen=(session.loopback(),)))
+    metrics, stop, frames = Metrics("edge"), threading.Event(), Inbox()
+    with session.open_session(cfg.zenoh) as zs:
+        daemon = EdgeDaemon(cfg, zs, {CAM: Crashing(make_encoder("h264"), fail_at=2)}, metrics)
+        sup = Supervisor(stop)
+        sub = session.subscribe(zs, keys.frame(ROBOT, CAM), frames, Metrics("t"))
+        raw = MessagePublisher(zs, keys.raw(ROBOT, CAM))
+        obs = MessagePublisher(zs, keys.obs(ROBOT))
+        daemon.start(sup)
+        try:
+            for seq in range(4):
+                raw.put(wire.RawFrame(robot=ROBOT, camera=CAM, seq=seq,
+                                      capture_ns=time.time_ns(),
+                                      image=synthetic_frame(SIZE, SIZE, t=seq)))
+                obs.put(wire.Obs(seq=seq, capture_ns=time.time_ns(), robot=ROBOT, task="t",
+                                 instruction="i", state=np.zeros(9, np.float32),
+                                 cameras=(CAM,), height=SIZE, width=SIZE))
+                time.sleep(0.1)
+            assert wait_for(lambda: len(frames.of(wire.Frame)) == 3)
+        finally:
+            sup.join()
+            sub.undeclare()
+            raw.close()
+            obs.close()
+            daemon.close()
+    assert sup.failed is None
+    assert metrics.counter("errors.encode.RuntimeError") == 1
+    assert metrics.counter(f"encode_errors.{CAM}") == 1
+    got = [(f.obs_seq, f.refresh) for f in frames.of(wire.Frame)]
+    assert got == [(0, True), (2, True), (3, False)]  # obs 1 lost, obs 2 restarts the stream
 
 
 def test_start_up_errors_are_reported_not_raised(caplog):
