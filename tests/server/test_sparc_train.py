@@ -144,6 +144,24 @@ def test_a_trained_selector_masks_and_sparc_writes_fewer_bytes_than_its_backbone
     decoded = SparcDecoder(shipped, camera=0).decode(masked, state)
     assert decoded.shape == frame.shape
 
+    # Offline, as the stream sends it: real bytes, a mask that is not sent, and the
+    # decoder's image identical to the model's own reconstruction.
+    import argparse
+
+    from server.codec_eval import evaluate_model
+    from server.policy import load_policy
+
+    args = argparse.Namespace(spacing=8, max_demos=1, maps=tmp / "maps", maps_per_camera=1)
+    policy = load_policy(setup[3])
+    ours = evaluate_model(str(path), policy, [str(paths["val"])], args)
+    theirs = evaluate_model(str(backbone), policy, [str(paths["val"])], args)
+    assert ours["decode_mismatches"] == theirs["decode_mismatches"] == 0
+    assert ours["observations"] == 3  # steps 0, 8, 16 of a 20-step demo
+    assert min(ours["mask_ratio_per_camera"].values()) > 0.2
+    assert max(theirs["mask_ratio_per_camera"].values()) == 0.0
+    assert ours["bpp"] < theirs["bpp"]
+    assert len(list((tmp / "maps").glob("*.png"))) == 6
+
 
 def test_stage_options_are_checked():
     with pytest.raises(ConfigError, match="multiple of --stride"):
