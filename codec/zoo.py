@@ -1,29 +1,29 @@
 """The model zoo: learned codecs by name, shipped as safetensors plus a JSON manifest.
 
 ``load("sparc")`` loads ``codec/zoo/sparc.safetensors`` with its manifest
-``codec/zoo/sparc.json`` (config, how it was trained, what it scores). A name with
-no shipped weights falls back to a fixed-seed initial model, flagged
-``trained: false`` in its manifest, so that every code path runs before training
-has produced weights. A path to a ``.safetensors`` file loads that file and the
-``.json`` beside it.
+``codec/zoo/sparc.json`` (config, how it was trained, what it scores). A path to a
+``.safetensors`` file loads that file and the ``.json`` beside it. Either way the
+weights must hash to the manifest's ``weights_hash``: a missing, mistyped or
+tampered file is an error that names the path, never a model that "works" on
+garbage. The fixed-seed untrained model (``trained: false`` in its manifest)
+exists only through :func:`initial_model`, which tests call by name.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import pathlib
 import threading
 from dataclasses import dataclass, fields
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from codec.api import CodecError
 from codec.sparc import SPARC, SparcConfig
 
-log = logging.getLogger(__name__)
 ZOO_DIR = pathlib.Path(__file__).parent / "zoo"
 # The initial models: the default widths; the backbone row has no selector.
 INITIAL = {
@@ -35,7 +35,11 @@ _INIT_LOCK = threading.Lock()
 
 
 class ModelNotFound(CodecError):
-    pass
+    """No weights (or no manifest) where the name or path says."""
+
+
+class WeightsMismatch(CodecError):
+    """The weights do not hash to what their manifest records."""
 
 
 @dataclass
@@ -72,6 +76,7 @@ def _finish(model: SPARC, manifest: dict) -> LoadedModel:
 
 
 def initial_model(name: str) -> LoadedModel:
+    """The fixed-seed, untrained model of ``name``: for tests, never a fallback."""
     cfg = INITIAL[name]
     # Seeding is global: serialize, or two threads building it at once differ.
     with _INIT_LOCK, torch.random.fork_rng():
@@ -82,25 +87,41 @@ def initial_model(name: str) -> LoadedModel:
     return _finish(model, manifest)
 
 
-def load(name_or_path: str = "sparc") -> LoadedModel:
+def weights_path(name_or_path: str) -> pathlib.Path:
+    """A zoo name (``hyperprior``) is ``codec/zoo/<name>.safetensors``; a path is itself."""
     path = pathlib.Path(name_or_path)
-    if path.suffix != ".safetensors":
-        path = ZOO_DIR / f"{name_or_path}.safetensors"
-        if not path.exists():
-            if name_or_path in INITIAL:
-                log.warning("no shipped weights for %r: using the fixed-seed initial model",
-                            name_or_path)
-                return initial_model(name_or_path)
-            raise ModelNotFound(
-                f"no model {name_or_path!r} in {ZOO_DIR} (known: {sorted(INITIAL)})")
-    if not path.exists():
-        raise ModelNotFound(f"{path} does not exist")
+    if path.suffix == ".safetensors":
+        return path
+    if len(path.parts) != 1 or not name_or_path.replace("_", "").replace("-", "").isalnum():
+        raise ModelNotFound(f"codec weights {name_or_path!r}: neither a zoo name nor a "
+                            ".safetensors file")
+    return ZOO_DIR / f"{name_or_path}.safetensors"
+
+
+def load(name_or_path: str = "sparc") -> LoadedModel:
+    path = weights_path(name_or_path)
+    if not path.is_file():
+        shipped = sorted(p.stem for p in ZOO_DIR.glob("*.safetensors"))
+        raise ModelNotFound(f"no codec weights at {path} (shipped models: {shipped})")
     manifest_path = path.with_suffix(".json")
-    if not manifest_path.exists():
+    if not manifest_path.is_file():
         raise ModelNotFound(f"{path} has no manifest {manifest_path.name} beside it")
-    manifest = json.loads(manifest_path.read_text())
-    model = SPARC(_config_from(manifest["config"]))
-    state = load_file(str(path))
+    try:
+        manifest = json.loads(manifest_path.read_text())
+        config = manifest["config"]
+        expected = manifest["weights_hash"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise ModelNotFound(f"{manifest_path}: not a codec manifest ({e!r} missing or "
+                            "malformed)") from e
+    try:
+        state = load_file(str(path))
+    except (SafetensorError, OSError) as e:
+        raise ModelNotFound(f"{path}: not a safetensors file: {e}") from e
+    actual = weights_hash(state)
+    if actual != expected:
+        raise WeightsMismatch(f"{path}: weights hash {actual} differs from {expected!r} in "
+                              f"{manifest_path.name}")
+    model = SPARC(_config_from(config))
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise CodecError(f"{path}: missing {missing[:5]} unexpected {unexpected[:5]} tensors")

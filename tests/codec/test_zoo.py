@@ -1,0 +1,86 @@
+"""The model zoo loads only weights that are what their manifest claims (issue 10, item 4)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import types
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from codec.streams import open_decoders
+from codec.zoo import ZOO_DIR, ModelNotFound, WeightsMismatch, initial_model, load, save
+from server.daemon import main as server_main
+from sparc_stream.daemon_config import ServerConfig
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    path = tmp_path_factory.mktemp("zoo") / "hp.safetensors"
+    lm = initial_model("hyperprior")
+    want = save(lm.model, path, {"model_id": "hp-test", "trained": False})
+    return path, want
+
+
+@pytest.mark.parametrize("name", ["hyperprior", "sparc"])
+def test_the_shipped_models_hash_to_their_manifests(name):
+    lm = load(name)
+    manifest = json.loads((ZOO_DIR / f"{name}.json").read_text())
+    assert lm.weights_hash == manifest["weights_hash"] and manifest["trained"]
+
+
+def test_a_saved_model_loads_with_its_hash(saved):
+    path, want = saved
+    lm = load(str(path))
+    assert lm.weights_hash == want and lm.model_id == "hp-test"
+
+
+def test_a_missing_name_or_path_is_an_error_naming_it(tmp_path):
+    with pytest.raises(ModelNotFound, match=r"no codec weights at .*codec/zoo/hyperprio\."):
+        load("hyperprio")  # a typo: no silent random model any more
+    missing = tmp_path / "runs" / "hyperprior.safetensors"
+    with pytest.raises(ModelNotFound, match=f"no codec weights at {missing}"):
+        load(str(missing))
+    with pytest.raises(ModelNotFound, match="neither a zoo name nor a .safetensors file"):
+        load(str(tmp_path / "runs" / "hyperprior"))
+    with pytest.raises(ModelNotFound, match=f"no codec weights at {missing}"):
+        open_decoders("hyperprior", ("agentview",), {}, str(missing))
+
+
+def test_the_server_refuses_to_start_on_missing_weights(tmp_path, caplog):
+    caplog.set_level(logging.ERROR)
+    missing = tmp_path / "typo.safetensors"
+    cfg = ServerConfig(codec="hyperprior", codec_weights=str(missing))
+    policy = types.SimpleNamespace(cameras=cfg.cameras)  # start-up fails before it is used
+    assert server_main(cfg, policy=policy) == 2
+    assert f"no codec weights at {missing}" in caplog.text
+
+
+def test_tampered_weights_are_refused(saved, tmp_path):
+    path, want = saved
+    state = load_file(str(path))
+    name = sorted(state)[0]
+    state[name] = state[name] + torch.finfo(state[name].dtype).eps  # one tensor nudged
+    bad = tmp_path / "hp.safetensors"
+    save_file(state, str(bad))
+    bad.with_suffix(".json").write_text(path.with_suffix(".json").read_text())
+    with pytest.raises(WeightsMismatch, match=f"{bad}: weights hash .* differs from '{want}'"):
+        load(str(bad))
+
+
+def test_a_manifest_without_a_hash_or_a_garbage_file_is_refused(saved, tmp_path):
+    path, _ = saved
+    bare = tmp_path / "bare.safetensors"
+    bare.write_bytes(path.read_bytes())
+    manifest = json.loads(path.with_suffix(".json").read_text())
+    del manifest["weights_hash"]
+    bare.with_suffix(".json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelNotFound, match="bare.json: not a codec manifest"):
+        load(str(bare))
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"not a tensor file")
+    junk.with_suffix(".json").write_text(path.with_suffix(".json").read_text())
+    with pytest.raises(ModelNotFound, match="junk.safetensors: not a safetensors file"):
+        load(str(junk))
