@@ -151,6 +151,7 @@ class SparcDecoder(_Learned, StreamDecoder):
         StreamDecoder.__init__(self)
         _Learned.__init__(self, model, camera, mask_ratio)
         self.last_state: CodingState | None = None
+        self.last_symbols: np.ndarray | None = None  # (M, h, w) round(y - mu), 0 where masked
 
     def reset(self) -> None:
         super().reset()
@@ -191,6 +192,7 @@ class SparcDecoder(_Learned, StreamDecoder):
         self.memory.push(cs.u)
         self._last_seq = frame.seq
         self.last_state = cs
+        self.last_symbols = symbols.reshape(cs.mask.shape)  # what codec.allocation charges
         t.update(hyper_entropy_dec_ms=(t1 - t0) * 1e3, entropy_dec_ms=(t3 - t2) * 1e3,
                  main_dec_ms=(t4 - t3) * 1e3, decode_ms=(t4 - t0) * 1e3)
         self.last_timings = t

@@ -57,6 +57,7 @@ from codec.api import (
 from codec.streams import open_decoders
 from server.assembler import Arrival, Assembler, Complete
 from server.policy.base import Policy, PolicyError
+from server.recording import ServerRecorder
 from server.serving import LatestSlot, check_cameras, load_serving_policy
 from sparc_stream import keys, session, wire
 from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_from_args
@@ -85,7 +86,7 @@ class ServerDaemon:
     """Subscriptions, the decode and policy threads and the publishers of one server."""
 
     def __init__(self, cfg: ServerConfig, zsession, decoders: dict[str, StreamDecoder],
-                 policy: Policy, metrics: Metrics) -> None:
+                 policy: Policy, metrics: Metrics, recorder: ServerRecorder | None = None) -> None:
         self.cfg = cfg
         self.metrics = metrics
         self.policy = policy
@@ -99,6 +100,7 @@ class ServerDaemon:
         self._asked: dict[str, float] = {}  # camera -> perf_counter of the last refresh request
         self._last_good: dict[str, int] = {}  # camera -> last frame seq decoded
         self._undeclare: list = []
+        self._recorder = recorder  # --rerun
 
     # ------------------------------------------------------------------ wiring
 
@@ -233,6 +235,8 @@ class ServerDaemon:
             log.info("camera %s resumed at refresh frame %d", cam, frame.seq)
         self._last_good[cam] = frame.seq
         self.metrics.count(f"decoded.{cam}")
+        if self._recorder is not None:
+            self._recorder.decoded(cam, self._decoders[cam], frame, image, decode_ms)
         timings = self._frame_timings(cam, arrival, decode_ms)
         done = self._assembler.decoded(cam, frame.obs_seq, image, timings, time.perf_counter())
         if done is not None:
@@ -346,6 +350,8 @@ class ServerDaemon:
             unexpected(m, "policy", f"robot {self.cfg.robot} obs {obs.seq}", e)
             return
         self._actions_pub.put(msg)
+        if self._recorder is not None:
+            self._recorder.served(obs.seq, timings)
         for name in ("assemble_ms", "queue_wait_ms", "policy_ms", "server_ms",
                      "capture_to_actions_ms"):
             if name in timings:
@@ -365,11 +371,10 @@ def main(cfg: ServerConfig, policy: Policy | None = None,
     stop = stop or threading.Event()
     try:
         cfg.validate()
-        if cfg.rerun:
-            raise ConfigError("--rerun is not implemented by the server yet")
         policy = policy if policy is not None else load_serving_policy(cfg)
         check_cameras(policy, cfg.cameras)
         decoders = open_decoders(cfg.codec, cfg.cameras, cfg.codec_options, cfg.codec_weights)
+        recorder = ServerRecorder(cfg.rerun, cfg.robot) if cfg.rerun else None
     except (ConfigError, CodecError, PolicyError) as e:
         log.error("server: %s", e)
         return 2
@@ -379,7 +384,7 @@ def main(cfg: ServerConfig, policy: Policy | None = None,
     with handle_signals(stop):
         try:
             with session.open_session(cfg.zenoh) as zs:
-                daemon = ServerDaemon(cfg, zs, decoders, policy, metrics)
+                daemon = ServerDaemon(cfg, zs, decoders, policy, metrics, recorder)
                 try:
                     daemon.start(supervisor)
                     while not stop.wait(0.2):  # a bounded wait: signals are handled promptly
@@ -390,6 +395,9 @@ def main(cfg: ServerConfig, policy: Policy | None = None,
         except SessionError as e:
             log.error("server: %s", e)
             return 2
+        finally:
+            if recorder is not None:
+                recorder.close()
     log.info("server stopped: %s", metrics.counters())
     return 1 if supervisor.failed else 0
 

@@ -12,9 +12,9 @@ import pathlib
 
 import numpy as np
 
-log = logging.getLogger(__name__)
+from sparc_stream.recording import APPLICATION_ID
 
-APPLICATION_ID = "sparc-stream"
+log = logging.getLogger(__name__)
 
 
 class SimRecorder:

@@ -137,6 +137,7 @@ def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib
         "server": [*base, "server", *common, *codec, *_kv(server_opts),
                    *(["--policy-path", args.policy_path] if args.policy_path else []),
                    "--threads", str(args.threads),
+                   *(["--rerun", str(workdir / "server.rrd")] if args.rerun else []),
                    *_zenoh(eps["server"], [eps["observer"]], zconf)],
         "edge": [*base, "edge", *common, *codec, *_kv(edge_opts), *size,
                  "--threads", str(args.threads),

@@ -1,7 +1,9 @@
 """`sparc demo --rerun PATH.rrd`: one rerun recording of the run, written after it ended.
 
 The sim records its camera frames, executed actions, stalls and latency while
-it runs (``sim_client.recording``, entities ``sim/...``). After the run the
+it runs (``sim_client.recording``, entities ``sim/...``); the server records the
+frames it decoded, where their bits went and its latency (``server.recording``,
+entities ``server/...`` and ``latency/server/...``). After the run the
 demo replays every frame it heard through decoders opened as the server opens its
 (``codec.streams``, same codec, options and weights; decoding is
 deterministic, so these are the images the policy saw) and adds, per camera
@@ -9,15 +11,15 @@ and observation (timeline ``obs_seq``, shared with the sim's part):
 
     codec/<cam>/decoded   the decoded frame
     codec/<cam>/error     |decoded - raw|, mean over RGB, as a heat map
-    codec/<cam>/bits      learned codecs: expected bits per latent position (the entropy
-                          of the decoder's Gaussian model at each kept entry's scale,
-                          summed over channels; z is not included), upsampled to the frame
+    codec/<cam>/bits      learned codecs: bits the entropy coder spent per latent position
+                          (``codec.allocation``: summed over channels; z is not included),
+                          upsampled to the frame
     codec/<cam>/mask      learned codecs: fraction of latent channels kept per position
     codec/<cam>/bpp       latent_bytes * 8 / (H * W)
     latency/<stage>_ms    the demo's per-observation stages
     server/chunk          every action chunk (and server/first_action)
 
-Both parts are joined into one recording with ``rerun rrd route`` (the rerun
+The parts are joined into one recording with ``rerun rrd route`` (the rerun
 CLI ships with rerun-sdk). Importing this module is light; ``write`` loads
 torch through the decoders, which is why the demo only calls it at the end.
 """
@@ -26,7 +28,7 @@ from __future__ import annotations
 
 import json
 import logging
-import math
+import os
 import pathlib
 import shutil
 import subprocess
@@ -36,59 +38,21 @@ from typing import Any
 import numpy as np
 
 from sparc_stream.demo_report import stage_samples
+from sparc_stream.recording import APPLICATION_ID, heat
 
 log = logging.getLogger(__name__)
 
-APPLICATION_ID = "sparc-stream"
 RECORDING_ID = "sparc-demo"
-BITS_LEARNED = "expected bits per latent position (entropy of the Gaussian model)"
+BITS_LEARNED = "coded bits per latent position (y, summed over channels)"
 BITS_NONE = "no per-position bits for this codec: decoded-minus-raw error maps only"
 
 
-def heat(values: np.ndarray, vmax: float | None = None) -> np.ndarray:
-    """A 2-D array as an RGB uint8 heat map (matplotlib's inferno), 0..vmax."""
-    from matplotlib import colormaps
-
-    vmax = float(values.max()) if vmax is None else vmax
-    scaled = np.clip(values / vmax, 0.0, 1.0) if vmax > 0 else np.zeros_like(values)
-    return (colormaps["inferno"](scaled)[..., :3] * 255).astype(np.uint8)
-
-
-def entropy_table(scale_table: np.ndarray, tail: int) -> np.ndarray:
-    """Bits of one symbol coded with each table scale: H(round(N(0, sigma)))."""
-    s = np.arange(-tail, tail + 1, dtype=np.float64)[:, None]
-    sigma = np.asarray(scale_table, np.float64)[None, :]
-    erfc = np.vectorize(math.erfc)
-    cdf = lambda x: 0.5 * erfc(-x / math.sqrt(2.0))  # noqa: E731
-    p = np.clip(cdf((s + 0.5) / sigma) - cdf((s - 0.5) / sigma), 1e-12, 1.0)
-    return -(p * np.log2(p)).sum(axis=0)
-
-
-def _bits_maps(decoder, table: np.ndarray | None, shape: tuple[int, int]):
-    state = getattr(decoder, "last_state", None)
-    if table is None or state is None:
-        return None
-    mask = np.asarray(state.mask, bool)
-    bits = (table[np.asarray(state.indexes, np.int64)] * mask).sum(axis=0)
-    fy, fx = shape[0] // bits.shape[0], shape[1] // bits.shape[1]
-    up = lambda a: np.kron(a, np.ones((fy, fx)))  # noqa: E731
-    return up(bits), up(mask.mean(axis=0))
-
-
-def _decoder_table(decoder) -> np.ndarray | None:
-    gc = getattr(getattr(getattr(decoder, "model", None), "backbone", None),
-                 "gaussian_conditional", None)
-    if gc is None:
-        return None
-    return entropy_table(gc.scale_table.numpy(), gc.tail)
-
-
 def _log_frames(rec, rr, observer, decoders: dict) -> tuple[int, int]:
+    from codec.allocation import bits_and_mask
     from codec.api import CodecError
 
     decoded = failed = 0
     frames = {(f.camera, f.seq): f for f in observer.frames}
-    tables = {cam: _decoder_table(dec) for cam, dec in decoders.items()}
     for cam, seq in sorted(frames, key=lambda k: (k[0], k[1])):
         frame = frames[(cam, seq)]
         obs = observer.obs.get(frame.obs_seq)
@@ -108,7 +72,7 @@ def _log_frames(rec, rr, observer, decoders: dict) -> tuple[int, int]:
         if raw is not None:
             err = np.abs(image.astype(np.int16) - raw.astype(np.int16)).mean(axis=-1)
             rec.log(f"codec/{cam}/error", rr.Image(heat(err, vmax=64.0)))
-        maps = _bits_maps(decoders[cam], tables[cam], image.shape[:2])
+        maps = bits_and_mask(decoders[cam], image.shape[:2])
         if maps is not None:
             rec.log(f"codec/{cam}/bits", rr.Image(heat(maps[0])))
             rec.log(f"codec/{cam}/mask", rr.Image(heat(maps[1], vmax=1.0)))
@@ -141,9 +105,13 @@ def _join(parts: list[pathlib.Path], out: pathlib.Path) -> bool:
     cli = _rerun_cli()
     if cli is None:
         return False
+    # Into a file of its own, renamed at the end: routing into one of its own inputs (--rerun
+    # inside --workdir) reads what it writes and grows without end.
+    tmp = out.with_name(out.name + ".joining")
     subprocess.run([cli, "rrd", "route", "--recording-id", RECORDING_ID, "--application-id",
-                    APPLICATION_ID, *map(str, parts), "-o", str(out)], check=True,
+                    APPLICATION_ID, *map(str, parts), "-o", str(tmp)], check=True,
                    capture_output=True, timeout=300)
+    os.replace(tmp, out)
     return True
 
 
@@ -151,11 +119,12 @@ def write(path: pathlib.Path, observer, report: dict[str, Any], workdir: pathlib
           codec: str, options: dict[str, Any], weights: str) -> dict[str, Any]:
     import rerun as rr
 
+    from codec.allocation import is_learned
     from codec.streams import open_decoders
 
     cameras = tuple(observer.cameras)
     decoders = open_decoders(codec, cameras, options, weights)
-    part = workdir / "demo.rrd"
+    part = workdir / "demo-replay.rrd"  # not demo.rrd: --rerun may name that file in workdir
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=RECORDING_ID)
     rec.save(str(part))
     decoded, failed = _log_frames(rec, rr, observer, decoders)
@@ -164,13 +133,13 @@ def write(path: pathlib.Path, observer, report: dict[str, Any], workdir: pathlib
     _log_actions(rec, rr, observer.actions)
     rec.flush()
     rec.disconnect()
-    learned = any(_decoder_table(d) is not None for d in decoders.values())
-    parts = [p for p in (workdir / "sim.rrd", part) if p.exists()]
+    learned = any(is_learned(d) for d in decoders.values())
+    parts = [p for p in (workdir / "sim.rrd", workdir / "server.rrd", part) if p.exists()]
     path.parent.mkdir(parents=True, exist_ok=True)
     joined = _join(parts, path)
-    if not joined:
+    if not joined and part.resolve() != path.resolve():
         shutil.copyfile(part, path)
-        log.warning("no rerun CLI: the sim's part stays in %s", workdir / "sim.rrd")
+        log.warning("no rerun CLI: the sim's and the server's parts stay in %s", workdir)
     return {"path": str(path), "parts": [str(p) for p in parts], "joined": joined,
             "frames_decoded": decoded, "frames_not_decoded": failed,
             "bits": BITS_LEARNED if learned else BITS_NONE}

@@ -149,15 +149,6 @@ def test_summary_adds_up_the_cameras():
     assert "end-to-end" in table and "1/1" in table
 
 
-def test_entropy_table_follows_the_gaussian():
-    from sparc_stream.demo_rerun import entropy_table
-
-    h = entropy_table(np.array([0.11, 1.0, 20.0]), tail=255)
-    assert h[0] < 1e-3  # a sure symbol costs nothing
-    assert h[2] == pytest.approx(np.log2(20.0 * np.sqrt(2 * np.pi * np.e)), abs=0.01)
-    assert h[0] < h[1] < h[2]
-
-
 SHIPPED_CODEC = ROOT / "codec" / "zoo" / "hyperprior.json"
 
 
@@ -205,4 +196,14 @@ def test_the_demo_runs_end_to_end_with_the_shipped_weights(tmp_path):
     assert s["episodes"] == 1 and s["chunks"] > 0 and s["bpp"]["mean"] > 0
     assert all(s["latency_ms"][stage]["n"] > 0 for stage in demo_report.STAGES)
     assert "end-to-end" in out.stdout
-    assert report["rerun"]["frames_decoded"] > 0 and (tmp_path / "demo.rrd").stat().st_size
+    assert report["rerun"]["frames_decoded"] > 0 and report["rerun"]["joined"]
+    # One file holds the server's live part: decoded frames and bit allocation per camera.
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(tmp_path / "demo.rrd").stream().to_chunks():
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    for cam in report["sim"]["cameras"]:
+        for what in ("decoded", "bits", "mask"):
+            assert rows.get(f"/server/{cam}/{what}", 0) >= s["chunks"], (cam, what)
+    assert rows.get("/latency/server/policy_ms", 0) >= s["chunks"]
