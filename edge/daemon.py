@@ -21,7 +21,12 @@ The contract between robot, edge and server (the sim client codes against it too
   next frame of that camera (every camera when ``camera == ""``) decodes on its
   own. It also refreshes every stream when a server's liveliness token appears
   (a restarted server has no memory), and counts servers lost and joined.
-* With ``--source opencv`` frames come from ``cv2.VideoCapture`` instead (edge.sources).
+* With ``--source opencv`` frames come from ``cv2.VideoCapture`` instead (edge.sources),
+  whose watchdog reports and restarts a camera that died or stalled.
+* A frame captured more than ``--max-frame-age-s`` ago is never encoded: a raw
+  frame that old is rejected (``rejected.raw.stale``), one that aged waiting for
+  the encoder is dropped (``dropped.stale.<cam>``), an opencv camera without a
+  fresh frame gives none (``dropped.no_frame.<cam>``).
   With ``--state-source zenoh`` each Obs from the robot takes the newest frame of
   every camera; with ``--state-source none`` (no robot state source exists) the
   edge publishes its own Obs at ``--capture-fps`` with a zero state, the
@@ -148,6 +153,11 @@ class EdgeDaemon:
         now, now_ns = time.perf_counter(), time.time_ns()
         if raw.capture_ns:
             self.metrics.observe("capture_to_edge_ms", (now_ns - raw.capture_ns) / 1e6)
+        if now_ns - raw.capture_ns > cfg.max_frame_age_s * 1e9:
+            reject(self.metrics, "raw", "stale", where,
+                   f"frame {raw.seq} was captured {(now_ns - raw.capture_ns) / 1e9:.3g} s ago, "
+                   f"over --max-frame-age-s {cfg.max_frame_age_s}")
+            return
         with self._lock:
             job = self._pairer.add_raw(raw, now, now_ns)
         if job is not None:
@@ -237,6 +247,10 @@ class EdgeDaemon:
 
     def _encode(self, job: Job) -> None:
         cam, enc, m = job.camera, self._encoders[job.camera], self.metrics
+        if time.time_ns() - job.capture_ns > self.cfg.max_frame_age_s * 1e9:
+            # It aged waiting for the encoder; the encoder never saw it, so the stream holds.
+            m.drop(f"stale.{cam}")
+            return
         with self._lock:
             refresh = cam in self._refresh
             self._refresh.discard(cam)
@@ -326,7 +340,8 @@ def main(cfg: EdgeConfig, stop: threading.Event | None = None) -> int:
         try:
             if cfg.source == "opencv":
                 frames = OpenCVSource(cfg.cameras, cfg.opencv_sources, cfg.image_height,
-                                      cfg.image_width, metrics, loop=cfg.opencv_loop)
+                                      cfg.image_width, metrics, loop=cfg.opencv_loop,
+                                      max_age_s=cfg.max_frame_age_s)
                 frames.start()
             with session.open_session(cfg.zenoh) as zs:
                 daemon = EdgeDaemon(cfg, zs, encoders, metrics, frames)

@@ -24,7 +24,10 @@ See ``edge/daemon.py`` for the contract between robot, edge and server. Here:
   once per ``--refresh-interval-s`` per camera); that camera's frames are
   dropped until its next refresh frame decodes. So are frames that waited longer
   than ``--max-obs-age-s`` for the decoder (``dropped.stale.<cam>``): an overloaded
-  server skips ahead instead of building a backlog. A frame of another codec, model
+  server skips ahead instead of building a backlog. An observation one of whose
+  frames was captured more than ``--max-frame-age-s`` before it (a frozen camera;
+  both capture times come from the robot host) is refused after decoding
+  (``refused.stale_camera.<cam>``). A frame of another codec, model
   or weights is refused (``refused.model_mismatch.<cam>``), the reason logged
   once per ``--mismatch-log-every``.
 * Bad input on every topic (obs, frame) is rejected with a logged reason and a
@@ -235,6 +238,9 @@ class ServerDaemon:
             log.info("camera %s resumed at refresh frame %d", cam, frame.seq)
         self._last_good[cam] = frame.seq
         self.metrics.count(f"decoded.{cam}")
+        if obs.capture_ns - frame.capture_ns > self.cfg.max_frame_age_s * 1e9:
+            self._stale_camera(cam, frame, obs)
+            return
         if self._recorder is not None:
             self._recorder.decoded(cam, self._decoders[cam], frame, image, decode_ms)
         timings = self._frame_timings(cam, arrival, decode_ms)
@@ -291,6 +297,16 @@ class ServerDaemon:
                         "(%d stale frames so far)", cam, self.cfg.max_obs_age_s, n)
         self._broken[cam] = "stale"
         self._ask_refresh(cam, "stale", frame.seq)
+
+    def _stale_camera(self, cam: str, frame: wire.Frame, obs: wire.Obs) -> None:
+        # Decoded, for the stream's memory; but a frozen camera must not reach the policy.
+        n = self.metrics.count(f"refused.stale_camera.{cam}")
+        self._assembler.failed(frame.obs_seq)
+        if n <= 10 or n % 1000 == 0:
+            log.warning("camera %s: frame %d was captured %.3g s before obs %d, over "
+                        "--max-frame-age-s %s: observation refused (%d so far)", cam, frame.seq,
+                        (obs.capture_ns - frame.capture_ns) / 1e9, obs.seq,
+                        self.cfg.max_frame_age_s, n)
 
     def _ask_refresh(self, cam: str, why: str, seq: int) -> None:
         now = time.perf_counter()

@@ -117,6 +117,9 @@ class EdgeConfig:
                             "edge's own Obs")
     max_pending_s: float = _opt(2.0, "drop a raw frame or an observation that finds no partner "
                                 "(same seq) within this many seconds")
+    max_frame_age_s: float = _opt(1.0, "refuse a camera frame captured longer ago than this; "
+                                  "an opencv camera that gives no newer frame within it is "
+                                  "reported stalled and restarted")
     image_height: int = _size("height")
     image_width: int = _size("width")
     codec: str = _opt("hyperprior", "codec of every camera stream (a name from codec.registry: "
@@ -143,6 +146,7 @@ class EdgeConfig:
                               "frames from zenoh come with the robot's own Obs")
         _positive("capture_fps", self.capture_fps)
         _positive("max_pending_s", self.max_pending_s)
+        _positive("max_frame_age_s", self.max_frame_age_s)
 
 
 @dataclass
@@ -167,6 +171,9 @@ class ServerConfig:
     refresh_interval_s: float = _opt(0.25, "while a camera stream is broken (gap, desync, "
                                      "corrupt frame), ask the edge for a refresh at most this "
                                      "often")
+    max_frame_age_s: float = _opt(1.0, "refuse an observation a camera frame of which was "
+                                  "captured more than this many seconds before it (both "
+                                  "times are the robot host's clock)")
     max_image_side: int = _opt(2048, "refuse frames and observations taller or wider than this "
                                "many pixels, before anything is decoded")
     max_payload_bytes: int = _opt(4 * 2**20, "refuse frames whose codec payload is larger than "
@@ -186,6 +193,7 @@ class ServerConfig:
         _check_codec(self)
         _positive("max_obs_age_s", self.max_obs_age_s)
         _positive("refresh_interval_s", self.refresh_interval_s)
+        _positive("max_frame_age_s", self.max_frame_age_s)
         if not 0 < self.max_image_side <= wire.MAX_IMAGE_SIDE:
             raise ConfigError(f"max_image_side={self.max_image_side} is not in "
                               f"1..{wire.MAX_IMAGE_SIDE}")

@@ -1,7 +1,9 @@
-"""The OpenCV frame source: devices, files and URLs as RGB frames of the configured size."""
+"""The OpenCV frame source: devices, files and URLs as RGB frames of the configured size;
+frames age out, and a frozen or dead camera is reported and restarted."""
 
 from __future__ import annotations
 
+import threading
 import time
 
 import cv2
@@ -81,19 +83,102 @@ def test_a_video_file_plays_in_a_loop_at_the_configured_size(video):
     assert metrics.counter("capture_errors.front") == 0
 
 
-def test_without_loop_the_last_frame_stays(video):
+def test_without_loop_the_last_frame_ages_out(video):
+    # It used to stay forever: a camera that stopped fed its last frame to the policy.
     path, frames = video
     metrics = Metrics("t")
-    src = OpenCVSource(("front",), (str(path),), H, W, metrics, loop=False)
+    src = OpenCVSource(("front",), (str(path),), H, W, metrics, loop=False, max_age_s=0.3)
     src.start()
     try:
-        assert wait_for(lambda: metrics.counter("captured.front") == 5)
-        time.sleep(0.2)
+        assert wait_for(lambda: metrics.counter("camera_ended.front") == 1)
         got = src.latest("front")
+        np.testing.assert_array_equal(got.image, frames[-1])  # young enough, still served
+        assert wait_for(lambda: src.latest("front") is None, timeout=1.0)
+        time.sleep(0.3)
     finally:
         src.close()
-    assert metrics.counter("captured.front") == 5
-    np.testing.assert_array_equal(got.image, frames[-1])
+    assert metrics.counter("captured.front") == 5 and metrics.counter("stale.front") >= 1
+    assert metrics.counter("camera_restarts.front") == 0  # an ended file is not restarted
+
+
+class FreezableCapture:
+    """A camera at ~100 fps whose first opening freezes in read() once ``freeze`` is set
+    (until ``thaw``); opened again, it is a healthy camera. Injected through ``capture=``."""
+
+    freeze, thaw = threading.Event(), threading.Event()
+    opened: list = []
+
+    def __init__(self, spec) -> None:
+        self.first = not FreezableCapture.opened
+        FreezableCapture.opened.append(self)
+        self.n = 0
+
+    def isOpened(self) -> bool:
+        return True
+
+    def read(self):
+        if self.first and FreezableCapture.freeze.is_set():
+            FreezableCapture.thaw.wait(10)
+        time.sleep(0.01)
+        self.n += 1
+        return True, np.full((10, 10), self.n % 256, np.uint8)
+
+    def get(self, prop):
+        return 0.0
+
+    def release(self) -> None:
+        pass
+
+
+def test_a_camera_frozen_mid_stream_is_detected_within_its_age_and_restarted():
+    FreezableCapture.opened, age = [], 0.3
+    FreezableCapture.freeze.clear()
+    FreezableCapture.thaw.clear()
+    metrics = Metrics("t")
+    src = OpenCVSource(("front",), ("0",), H, W, metrics, capture=FreezableCapture,
+                       max_age_s=age)
+    src.start()
+    try:
+        assert wait_for(lambda: metrics.counter("captured.front") >= 10)
+        FreezableCapture.freeze.set()
+        frozen = time.time_ns()
+        seen = []
+        while metrics.counter("camera_stalled.front") == 0 and time.time_ns() - frozen < 5e9:
+            got = src.latest("front")
+            if got is not None:
+                seen.append((time.time_ns(), got.capture_ns))
+            time.sleep(0.005)
+        detected = (time.time_ns() - frozen) / 1e9
+        # Never served older than the age; stall reported within age + one watchdog period.
+        assert all(now - cap <= age * 1e9 for now, cap in seen)
+        assert detected <= age * 1.25 + 0.15, detected
+        assert wait_for(lambda: metrics.counter("camera_restarts.front") == 1)
+        assert wait_for(lambda: src.latest("front") is not None)  # the fresh capture's frames
+        assert len(FreezableCapture.opened) == 2
+    finally:
+        FreezableCapture.thaw.set()
+        src.close()
+
+
+class DyingCapture(FreezableCapture):
+    def read(self):
+        if self.first and self.n >= 5:
+            raise RuntimeError("driver crashed")
+        return super().read()
+
+
+def test_a_capture_thread_that_dies_is_reported_and_restarted():
+    FreezableCapture.opened = []
+    FreezableCapture.freeze.clear()
+    metrics = Metrics("t")
+    src = OpenCVSource(("front",), ("0",), H, W, metrics, capture=DyingCapture, max_age_s=0.3)
+    src.start()
+    try:
+        assert wait_for(lambda: metrics.counter("camera_died.front") == 1)
+        assert wait_for(lambda: metrics.counter("camera_restarts.front") == 1)
+        assert wait_for(lambda: src.latest("front") is not None)
+    finally:
+        src.close()
 
 
 class FlakyCapture:
@@ -124,7 +209,8 @@ class FlakyCapture:
 def test_failed_reads_are_counted_and_the_device_reopened():
     FlakyCapture.opened = []
     metrics = Metrics("t")
-    src = OpenCVSource(("front",), ("0",), H, W, metrics, capture=FlakyCapture)
+    # An age past the reopen time: this is the reader's own reopen, not the watchdog's restart.
+    src = OpenCVSource(("front",), ("0",), H, W, metrics, capture=FlakyCapture, max_age_s=30)
     assert src.latest("front") is None
     src.start()
     try:

@@ -92,9 +92,11 @@ class Rig:
                                   state=np.zeros(9, np.float32), cameras=CAMS, height=SIZE,
                                   width=SIZE))
 
-    def frame(self, cam: str, frame: wire.Frame, obs_seq: int) -> None:
-        self.frame_pubs[cam].put(dataclasses.replace(frame, robot=ROBOT, camera=cam,
-                                                     obs_seq=obs_seq))
+    def frame(self, cam: str, frame: wire.Frame, obs_seq: int, capture_ns: int = 0) -> None:
+        """Publish ``frame`` as camera ``cam``'s frame of ``obs_seq``, captured now by default."""
+        self.frame_pubs[cam].put(dataclasses.replace(
+            frame, robot=ROBOT, camera=cam, obs_seq=obs_seq,
+            capture_ns=capture_ns or time.time_ns()))
 
     def answered(self) -> list[int]:
         return [a.obs_seq for a in self.actions.all()]

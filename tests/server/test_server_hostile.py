@@ -1,4 +1,5 @@
-"""Hostile input to the server daemon: nothing a peer sends may stop it (issue 10, item 2).
+"""Hostile or stale input to the server daemon: nothing a peer sends may stop it, and a
+frozen camera never reaches the policy (issue 10, items 2 and 3).
 
 The daemon runs on a loopback session (tests/server/server_rig.py); each test sends
 one bad message, checks it was counted and dropped, then that the next observation is
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import struct
+import time
 
 import cv2
 import pytest
@@ -146,6 +148,21 @@ def test_an_untyped_policy_error_drops_the_observation_and_serving_goes_on(rig_f
     assert wait_for(lambda: rig.metrics.counter("errors.policy.RuntimeError") == 1)
     send(rig, enc, 1)
     assert wait_for(lambda: rig.answered() == [1])
+
+
+def test_an_observation_with_a_frozen_camera_is_refused_and_the_stream_stays(rig_factory):
+    rig = rig_factory("h264")
+    enc = {c: make_encoder("h264") for c in CAMS}
+    send(rig, enc, 0)
+    assert wait_for(lambda: rig.answered() == [0])
+    rig.obs(1)
+    frozen = time.time_ns() - int(1.5e9)  # captured 1.5 s before the obs; the limit is 1 s
+    rig.frame(CAMS[0], enc[CAMS[0]].encode(image(1)), 1, capture_ns=frozen)
+    rig.frame(CAMS[1], enc[CAMS[1]].encode(image(1)), 1)
+    assert wait_for(lambda: rig.metrics.counter(f"refused.stale_camera.{CAMS[0]}") == 1)
+    send(rig, enc, 2)  # decoded for the stream's memory: the next P-frames still decode
+    assert wait_for(lambda: rig.answered() == [0, 2])
+    assert rig.controls.all() == []  # no refresh was needed
 
 
 @pytest.mark.parametrize("field,value", [("max_image_side", 0), ("max_image_side", 9000),
