@@ -1,6 +1,8 @@
 """The policy the server serves, and the drop-oldest hand-over to its thread.
 
-``--policy default`` is the project's flow-matching chunk policy, loaded from
+``--policy openpi:HOST:PORT`` forwards every observation to an openpi websocket
+policy server (``server.policy.openpi``). ``--policy default`` is the project's
+flow-matching chunk policy, loaded from
 ``--policy-path`` or, when that is empty, the shipped
 ``server/zoo/default_policy.safetensors`` (with its ``.json`` sidecar). Until
 that file is shipped the server refuses to start with an error naming it.
@@ -31,8 +33,12 @@ class PolicyNotFound(ConfigError):
 
 
 def load_serving_policy(cfg: ServerConfig) -> Policy:
+    if cfg.policy.startswith("openpi:"):  # a remote policy server (server.policy.openpi)
+        from server.policy.openpi import OpenpiPolicy
+
+        return OpenpiPolicy.from_spec(cfg.policy, cfg.policy_options)
     if cfg.policy not in POLICIES:
-        raise ConfigError(f"policy={cfg.policy!r} is not one of {POLICIES}")
+        raise ConfigError(f"policy={cfg.policy!r} is not one of {POLICIES} or openpi:HOST:PORT")
     path = pathlib.Path(cfg.policy_path) if cfg.policy_path else DEFAULT_POLICY
     if not path.exists():
         hint = ("train one with `sparc train policy` and ship it with `sparc export policy "

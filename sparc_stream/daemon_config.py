@@ -158,7 +158,8 @@ class ServerConfig:
     codec_options: dict[str, Any] = _opt({}, "decoder options as KEY=VALUE")
     codec_weights: str = _opt("", "weights file of a learned codec (empty: the shipped model)")
     policy: str = _opt("default", "policy to serve: default (the shipped flow-matching chunk "
-                       "policy) or another registered policy name")
+                       "policy) or openpi:HOST:PORT (a remote openpi websocket policy server; "
+                       "policy options key_map=FILE.yaml, timeout_s)")
     policy_path: str = _opt("", "policy checkpoint (safetensors + manifest); empty: shipped")
     policy_options: dict[str, Any] = _opt({}, "policy options as KEY=VALUE")
     device: str = _opt("cpu", "torch device of the policy (cpu, cuda, cuda:1); learned decoders "
