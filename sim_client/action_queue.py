@@ -79,9 +79,24 @@ class ActionQueue:
                 self.stalls += 1
             return action
 
-    def needs_observation(self) -> bool:
-        """True when the queue has fallen to the threshold fraction of a chunk."""
-        return len(self) <= self.threshold * self.chunk_size
+    def needs_observation(self, min_actions: int = 0) -> bool:
+        """True when the queue has fallen to the threshold fraction of a chunk, or to
+        ``min_actions`` (the measured round trip in steps plus a margin) if that is more:
+        a slow host or link asks earlier instead of running the queue dry."""
+        return len(self) <= max(self.threshold * self.chunk_size, min_actions)
+
+    def peek(self, n: int) -> np.ndarray:
+        """The next ``n`` queued actions from the current step on, stopping at the first
+        step with none: what the robot is committed to execute. (k, dims), k <= n."""
+        with self._lock:
+            out = []
+            for step in range(self.next_step, self.next_step + max(0, n)):
+                if step not in self._actions:
+                    break
+                out.append(self._actions[step])
+        if not out:
+            return np.zeros((0, 0), np.float32)
+        return np.stack(out).astype(np.float32)
 
     def reset(self) -> None:
         with self._lock:

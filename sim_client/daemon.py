@@ -35,6 +35,7 @@ import numpy as np
 
 from sim_client import results
 from sim_client.action_queue import ActionQueue
+from sim_client.latency import DelayEstimate, ExtraLatency
 from sim_client.link import Answer, RobotLink, Sent, StartupTimeout
 from sim_client.results import EpisodeResult
 from sparc_stream import wire
@@ -59,6 +60,7 @@ class _Pending:
     capture_start: float  # perf_counter before rendering
     capture_ms: float
     sent: Sent
+    committed: int = 0  # committed actions sent with it
 
 
 class SimClient:
@@ -78,6 +80,9 @@ class SimClient:
         self._pending: dict[int, _Pending] = {}
         self._gripper = GRIPPER_OPEN
         self._next_telemetry = time.monotonic()
+        self.delay = DelayEstimate(cfg.control_freq)
+        self.extra = ExtraLatency(cfg.extra_latency_ms, cfg.extra_jitter_ms)
+        self.max_committed = 0  # what the server's policy conditions on (from its answers)
 
     def run(self) -> bool:
         """Every episode of the config; False if stopped before the end."""
@@ -119,8 +124,9 @@ class SimClient:
         queue: ActionQueue | None = self._new_queue()
         in_flight: _Pending | None = None
         next_tick = time.perf_counter()
+        self.extra.clear()
         while not self.stop.is_set():
-            for answer in self.link.answers():
+            for answer in self.extra.release(self.link.answers()):
                 got = self._accept(answer, ep)
                 if got is None:
                     continue
@@ -134,14 +140,15 @@ class SimClient:
                 self.metrics.drop("actions", queue.dropped - before)
                 if in_flight is not None and msg.obs_seq >= in_flight.sent.seq:
                     in_flight = None
-            if queue is None or queue.needs_observation():
+            ask_at = self.delay.steps + self.cfg.delay_margin_steps
+            if queue is None or queue.needs_observation(ask_at):
                 if in_flight is not None and (time.perf_counter() - in_flight.sent.published
                                               > self.cfg.obs_timeout_s):
                     ep.timeouts += 1
                     self.metrics.count("obs_timeouts")
                     in_flight = None
                 if in_flight is None:
-                    in_flight = self._observe(ep)
+                    in_flight = self._observe(ep, self._committed(queue))
             action = queue.pop() if queue is not None else None
             if self._execute(action, ep, len(queue) if queue is not None else 0):
                 return
@@ -195,14 +202,25 @@ class SimClient:
             return None
         return ActionQueue(self.chunk_size, self.cfg.chunk_size_threshold, self.cfg.aggregation)
 
-    def _observe(self, ep: EpisodeResult) -> _Pending:
+    def _committed(self, queue: ActionQueue | None) -> np.ndarray | None:
+        """The queued actions the robot executes before an answer can arrive, as many as
+        the measured round trip plus a margin, up to what the server's policy takes."""
+        if queue is None or self.cfg.committed == "off" or self.max_committed == 0:
+            return None
+        n = min(self.delay.steps + self.cfg.delay_margin_steps, self.max_committed)
+        prefix = queue.peek(n)
+        return prefix if len(prefix) else None
+
+    def _observe(self, ep: EpisodeResult, committed: np.ndarray | None = None) -> _Pending:
         start = time.perf_counter()
         capture_ns = time.time_ns()
         images = {c: self.env.render_camera(c) for c in self.cfg.cameras}
         state = self.env.observe(with_images=False).state
         capture_ms = (time.perf_counter() - start) * 1e3
-        sent = self.link.publish(images, state, self.env.task, self.instruction, capture_ns)
-        pending = _Pending(ep.steps, start, capture_ms, sent)
+        sent = self.link.publish(images, state, self.env.task, self.instruction, capture_ns,
+                                 committed)
+        pending = _Pending(ep.steps, start, capture_ms, sent,
+                           0 if committed is None else len(committed))
         self._pending[sent.seq] = pending
         ep.observations += 1
         self.metrics.count("observations")
@@ -225,6 +243,8 @@ class SimClient:
         e2e = (answer.received - pending.capture_start) * 1e3
         ep.chunks += 1
         ep.roundtrip_ms.append(roundtrip)
+        self.delay.add(roundtrip)
+        self.max_committed = msg.max_committed
         self.metrics.count("chunks")
         self.metrics.observe("roundtrip_ms", roundtrip)
         self.metrics.observe("e2e_ms", e2e)
@@ -234,6 +254,7 @@ class SimClient:
             "roundtrip_ms": roundtrip, "e2e_ms": e2e, "raw_bytes": pending.sent.raw_bytes,
             "obs_bytes": pending.sent.obs_bytes,
             "late_steps": ep.steps - pending.step, "chunk": len(msg.actions),
+            "committed": pending.committed,
             "server_id": msg.server_id, "server": dict(msg.timings)})
         if self.recorder is not None:
             self.recorder.answer(msg.obs_seq, self.total_steps, roundtrip, e2e, msg.actions)

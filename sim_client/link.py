@@ -83,8 +83,10 @@ class RobotLink:
             return seq
 
     def publish(self, images: dict[str, np.ndarray], state: np.ndarray, task: str,
-                instruction: str, capture_ns: int) -> Sent:
-        """Raw frames first, then the obs that completes them (the edge waits for both)."""
+                instruction: str, capture_ns: int,
+                committed: np.ndarray | None = None) -> Sent:
+        """Raw frames first, then the obs that completes them (the edge waits for both).
+        ``committed``: the queued actions the robot executes before the answer arrives."""
         t0 = time.perf_counter()
         seq = self.new_seq()
         h, w = next(iter(images.values())).shape[:2]
@@ -97,7 +99,9 @@ class RobotLink:
         published = time.perf_counter()
         obs_bytes = self._obs.put(wire.Obs(
             seq=seq, capture_ns=capture_ns, robot=self.robot, task=task, instruction=instruction,
-            state=np.asarray(state, np.float32), cameras=self.cameras, height=h, width=w))
+            state=np.asarray(state, np.float32), cameras=self.cameras, height=h, width=w,
+            **({"committed": np.asarray(committed, np.float32)}
+               if committed is not None and len(committed) else {})))
         return Sent(seq, published, (time.perf_counter() - t0) * 1e3, raw_bytes, obs_bytes)
 
     def publish_telemetry(self) -> None:

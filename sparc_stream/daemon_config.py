@@ -244,6 +244,16 @@ class SimConfig:
                                      "counting a timeout and publishing the observation again")
     obs_timeout_s: float = _opt(2.0, "in real time, seconds after which an unanswered "
                                 "observation no longer blocks asking for a new one")
+    committed: str = _opt("auto", "real time: send the server the queued actions the robot "
+                          "executes before the answer can arrive (round trip estimated from "
+                          "the last answers, plus --delay-margin-steps), up to what the "
+                          "server's policy conditions on (auto), or never (off)",
+                          choices=("auto", "off"))
+    delay_margin_steps: int = _opt(1, "real time: control steps added to the measured round "
+                                   "trip, for the committed prefix and for when to ask")
+    extra_latency_ms: float = _opt(0.0, "real time: hold every received chunk back this long "
+                                   "(emulates a slow uplink on one machine)")
+    extra_jitter_ms: float = _opt(0.0, "real time: plus a uniform random delay up to this")
     actions_inbox_bytes: int = _opt(4 * 2**20, "bytes of action chunks waiting for the control "
                                     "loop at most; beyond it the oldest are dropped "
                                     "(dropped.inbox.actions)")
@@ -269,6 +279,9 @@ class SimConfig:
             raise ConfigError(f"episodes={self.episodes} must be at least 1")
         if any(s < 0 for s in self.seeds):
             raise ConfigError(f"seeds={list(self.seeds)} must be non-negative")
+        if self.delay_margin_steps < 0 or self.extra_latency_ms < 0 or self.extra_jitter_ms < 0:
+            raise ConfigError("delay_margin_steps, extra_latency_ms and extra_jitter_ms must "
+                              "be >= 0")
         if self.horizon < 0:
             raise ConfigError(f"horizon={self.horizon} must be 0 (the task's) or positive")
         if not 0.0 <= self.chunk_size_threshold <= 1.0:

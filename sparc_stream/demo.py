@@ -65,6 +65,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--aggregation", default=None, choices=AGGREGATIONS,
                    help="realtime: how overlapping chunks merge (default: the sim's, "
                         f"{SimConfig().aggregation})")
+    p.add_argument("--extra-latency-ms", type=float, default=0.0,
+                   help="realtime: hold every action chunk back this much longer at the robot "
+                        "(emulates a slow uplink)")
+    p.add_argument("--extra-jitter-ms", type=float, default=0.0,
+                   help="realtime: plus a uniform random delay up to this")
+    p.add_argument("--committed", choices=("auto", "off"), default="auto",
+                   help="realtime: send the policy the actions the robot is committed to "
+                        "(auto: when the server's policy conditions on them)")
     p.add_argument("--codec", default="hyperprior",
                    help="codec of every camera stream (any codec.registry name: hyperprior, "
                         "sparc, jpeg, webp, h264, raw, ...)")
@@ -145,6 +153,8 @@ def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib
         "sim": [*base, "sim", *common, "--task", args.task, *size, "--seeds", *seeds,
                 "--run-mode", args.run_mode, "--control-freq", str(args.control_freq),
                 *(["--aggregation", args.aggregation] if args.aggregation else []),
+                "--extra-latency-ms", str(args.extra_latency_ms),
+                "--extra-jitter-ms", str(args.extra_jitter_ms), "--committed", args.committed,
                 "--results-json", str(workdir / "sim.json"),
                 "--startup-timeout-s", str(args.startup_timeout),
                 *(["--rerun", str(workdir / "sim.rrd")] if args.rerun else []),

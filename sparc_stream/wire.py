@@ -394,6 +394,10 @@ class Obs(Message):
     cameras: tuple[str, ...]  # the cameras whose frames complete this observation
     height: int
     width: int
+    # (d, ACTION_DIM) float32: the actions the robot executes from this observation's step
+    # on before the answer can arrive (real-time chunking); none in lockstep. Added after
+    # the first golden bytes: an obs without it decodes with no committed actions.
+    committed: np.ndarray = field(default_factory=lambda: _no_actions())
 
     def validate(self) -> None:
         _non_negative("obs.seq", self.seq)
@@ -408,6 +412,21 @@ class Obs(Message):
             _name_field("obs.cameras", cam)
         _positive("obs.height", self.height, MAX_IMAGE_SIDE)
         _positive("obs.width", self.width, MAX_IMAGE_SIDE)
+        _action_rows("obs.committed", self.committed, 0)
+
+
+def _no_actions() -> np.ndarray:
+    return np.zeros((0, ACTION_DIM), np.float32)
+
+
+def _action_rows(where: str, a: np.ndarray, least: int) -> None:
+    """A (n, ACTION_DIM) float32 array of finite actions, least <= n <= MAX_CHUNK."""
+    _array(where, a, "float32", 2)
+    if a.shape[1] != ACTION_DIM:
+        raise ShapeError(f"{where}: expected {ACTION_DIM} columns, got {a.shape[1]}")
+    if not least <= a.shape[0] <= MAX_CHUNK:
+        raise FieldError(f"{where}: {a.shape[0]} actions is not in {least}..{MAX_CHUNK}")
+    _finite(where, a)  # a NaN must never reach a robot
 
 
 @dataclass(frozen=True, eq=False)
@@ -444,16 +463,15 @@ class Actions(Message):
     actions: np.ndarray  # (chunk, ACTION_DIM) float32
     timings: dict[str, float]  # server stages, ms
     server_id: str
+    # The most committed actions the server's policy conditions on (its manifest's
+    # max_delay; 0: none, so the robot sends none). Added after the first golden bytes.
+    max_committed: int = 0
 
     def validate(self) -> None:
         _name_field("actions.robot", self.robot)
         _non_negative("actions.obs_seq", self.obs_seq)
-        _array("actions.actions", self.actions, "float32", 2)
-        chunk, dim = self.actions.shape
-        if dim != ACTION_DIM:
-            raise ShapeError(f"actions.actions: expected {ACTION_DIM} columns, got {dim}")
-        _positive("actions chunk length", chunk, MAX_CHUNK)
-        _finite("actions.actions", self.actions)  # a NaN must never reach a robot
+        _action_rows("actions.actions", self.actions, 1)
+        _non_negative("actions.max_committed", self.max_committed)
 
 
 CONTROL_KINDS: tuple[str, ...] = ("refresh",)

@@ -50,8 +50,8 @@ class Responder:
     """A scripted server: answers each complete observation (obs + every raw frame) with a
     chunk whose row i is ``[i / 100, 0, ..., 0, +1]``; ignores the first ``ignore`` ones."""
 
-    def __init__(self, zs, chunk: int, ignore: int = 0):
-        self.chunk, self.ignore = chunk, ignore
+    def __init__(self, zs, chunk: int, ignore: int = 0, max_committed: int = 0):
+        self.chunk, self.ignore, self.max_committed = chunk, ignore, max_committed
         self.metrics = Metrics("responder")
         self.obs: list[wire.Obs] = []
         self.raw: dict[int, dict[str, wire.RawFrame]] = {}
@@ -80,7 +80,8 @@ class Responder:
             actions[:, 0] = np.arange(self.chunk) / 100
             actions[:, 1], actions[:, -1] = 0.5, 1.0
             self._pub.put(wire.Actions(robot=ROBOT, obs_seq=o.seq, actions=actions,
-                                       timings={"policy_ms": 1.0}, server_id="scripted"))
+                                       timings={"policy_ms": 1.0}, server_id="scripted",
+                                       max_committed=self.max_committed))
 
     def close(self) -> None:
         for t in self._tokens:
@@ -99,7 +100,7 @@ def env():
     e.close()
 
 
-def run_sim(env, tmp_path, chunk=None, ignore=0, **overrides):
+def run_sim(env, tmp_path, chunk=None, ignore=0, max_committed=0, **overrides):
     from sim_client.daemon import main
 
     ep = session.loopback()
@@ -108,7 +109,7 @@ def run_sim(env, tmp_path, chunk=None, ignore=0, **overrides):
                     zenoh=local(connect=(ep,)), **overrides)
     rec = RecordingEnv(env)
     with open_session(local(listen=(ep,))) as zs:
-        responder = Responder(zs, chunk, ignore) if chunk else None
+        responder = Responder(zs, chunk, ignore, max_committed) if chunk else None
         try:
             rc = main(cfg, env=rec)
         finally:
@@ -170,6 +171,28 @@ def test_realtime_queue_drops_the_steps_a_late_chunk_missed(env, tmp_path):
     played = [a for a in executed if a[1] == 0.5]  # the responder's mark
     assert len(played) == ep["steps"] - ep["stalls"]
     assert all(0 <= round(float(a[0]) * 100) < 8 for a in played)
+
+
+@pytest.mark.sim
+def test_realtime_sends_the_committed_prefix_the_server_can_take(env, tmp_path):
+    """Each observation after the first carries the queued actions the robot executes
+    before its answer can arrive: as many as the measured round trip (here with 100 ms of
+    emulated extra latency) plus a margin, up to the server's max_committed."""
+    rc, report, executed, responder = run_sim(
+        env, tmp_path, chunk=16, max_committed=4, horizon=40, control_freq=20.0,
+        extra_latency_ms=100.0, obs_timeout_s=5.0)
+    assert rc == 0
+    later = [o for o in responder.obs[1:] if o.seq in {r["seq"] for r in report["observations"]}]
+    assert later and all(1 <= len(o.committed) <= 4 for o in later)
+    assert all(np.all(o.committed[:, 1] == 0.5) for o in later)  # the responder's own rows
+    # >= 100 ms measured = 2+ steps at 20 Hz, + 1 of margin: 3 or 4 (the cap), unless the
+    # queue held fewer when the observation went out (a loaded machine runs late).
+    assert max(len(o.committed) for o in later) >= 3
+    assert [r["committed"] for r in report["observations"][1:]] == [len(o.committed)
+                                                                   for o in later]
+    rc, report, _, responder = run_sim(env, tmp_path, chunk=16, max_committed=4, horizon=20,
+                                       control_freq=20.0, committed="off")
+    assert rc == 0 and all(len(o.committed) == 0 for o in responder.obs)
 
 
 @pytest.mark.sim

@@ -22,12 +22,14 @@ def samples() -> dict[str, wire.Message]:
         "obs": wire.Obs(seq=7, capture_ns=1_700_000_000_000_000_000, robot="robot0", task="Lift",
                         instruction="lift the red cube",
                         state=np.array([0.5, -1.0, 2.25], np.float32),
-                        cameras=("agentview", "robot0_eye_in_hand"), height=128, width=128),
+                        cameras=("agentview", "robot0_eye_in_hand"), height=128, width=128,
+                        committed=np.arange(14, dtype=np.float32).reshape(2, 7) / 16),
         "raw": wire.RawFrame(robot="robot0", camera="agentview", seq=7, capture_ns=42,
                              image=np.arange(12, dtype=np.uint8).reshape(2, 2, 3)),
         "actions": wire.Actions(robot="robot0", obs_seq=7,
                                 actions=np.arange(14, dtype=np.float32).reshape(2, 7) / 8,
-                                timings={"policy_ms": 12.5}, server_id="gpu0-1"),
+                                timings={"policy_ms": 12.5}, server_id="gpu0-1",
+                                max_committed=10),
         "control": wire.Control(robot="robot0", camera="agentview", kind="refresh", reason="gap",
                                 last_good_seq=5),
         "telemetry": wire.Telemetry(source="edge:robot0", counters={"frames": 3, "rejected": 0},
@@ -49,11 +51,12 @@ GOLDEN = {
         "64655f6d73cb4012000000000000a76f62735f73657107"
     ),
     "obs": (
-        "8ba17601a174a36f6273a373657107aa636170747572655f6e73cf17979cfe362a0000a5726f626f74a6726f"
+        "8ca17601a174a36f6273a373657107aa636170747572655f6e73cf17979cfe362a0000a5726f626f74a6726f"
         "626f7430a47461736ba44c696674ab696e737472756374696f6eb16c69667420746865207265642063756265"
         "a57374617465c7190193a7666c6f617433329103c40c0000003f000080bf00001040a763616d6572617392a9"
         "6167656e7476696577b2726f626f74305f6579655f696e5f68616e64a6686569676874cc80a57769647468cc"
-        "80"
+        "80a9636f6d6d6974746564c7460193a7666c6f61743332920207c438000000000000803d0000003e0000403e"
+        "0000803e0000a03e0000c03e0000e03e0000003f0000103f0000203f0000303f0000403f0000503f"
     ),
     "raw": (
         "87a17601a174a3726177a5726f626f74a6726f626f7430a663616d657261a96167656e7476696577a3736571"
@@ -61,10 +64,11 @@ GOLDEN = {
         "090a0b"
     ),
     "actions": (
-        "87a17601a174a7616374696f6e73a5726f626f74a6726f626f7430a76f62735f73657107a7616374696f6e73"
+        "88a17601a174a7616374696f6e73a5726f626f74a6726f626f7430a76f62735f73657107a7616374696f6e73"
         "c7460193a7666c6f61743332920207c438000000000000003e0000803e0000c03e0000003f0000203f000040"
         "3f0000603f0000803f0000903f0000a03f0000b03f0000c03f0000d03fa774696d696e677381a9706f6c6963"
-        "795f6d73cb4029000000000000a97365727665725f6964a6677075302d31"
+        "795f6d73cb4029000000000000a97365727665725f6964a6677075302d31ad6d61785f636f6d6d6974746564"
+        "0a"
     ),
     "control": (
         "87a17601a174a7636f6e74726f6ca5726f626f74a6726f626f7430a663616d657261a96167656e7476696577"
@@ -123,6 +127,24 @@ def test_frame_without_obs_seq_decodes_as_minus_one():
     assert wire.Frame.from_bytes(packed(body)).obs_seq == -1
     with pytest.raises(wire.FieldError, match="obs_seq -2 is below -1"):
         dataclasses.replace(samples()["frame"], obs_seq=-2)
+
+
+def test_obs_and_actions_from_before_real_time_chunking_still_decode():
+    """Obs.committed and Actions.max_committed came after protocol 1's first bytes: an
+    old robot's obs carries no committed actions, an old server's policy takes none."""
+    obs = body_of(samples()["obs"])
+    del obs["committed"]
+    old = wire.Obs.from_bytes(packed(obs))
+    assert old.committed.shape == (0, 7) and old.committed.dtype == np.float32
+    actions = body_of(samples()["actions"])
+    del actions["max_committed"]
+    assert wire.Actions.from_bytes(packed(actions)).max_committed == 0
+    with pytest.raises(wire.ShapeError, match="7 columns"):
+        dataclasses.replace(samples()["obs"], committed=np.zeros((2, 3), np.float32))
+    with pytest.raises(wire.FieldError, match="NaN"):
+        dataclasses.replace(samples()["obs"], committed=np.full((1, 7), np.nan, np.float32))
+    with pytest.raises(wire.FieldError, match="negative"):
+        dataclasses.replace(samples()["actions"], max_committed=-1)
 
 
 def test_equality_sees_array_contents_and_dtype():
