@@ -110,6 +110,7 @@ def build(model: SPARC, paths: list[str], stride: int = 2, batch: int = 64) -> L
     row_step, state, actions, episode, starts, ends = [], [], [], [], [], []
     instructions, tasks, sizes = [], [], set()
     n = 0
+    paths = sorted(paths)  # the cache key does not depend on the order given
     demos = (d for p in paths for d in iter_demos(p, cameras=CAMERAS))
     for e, demo in enumerate(tqdm(demos, desc="cache backbone latents", unit="demo")):
         t = len(demo.actions)

@@ -345,7 +345,10 @@ class ServerDaemon:
         observation = Observation(
             images={c: done.images[c] for c in obs.cameras},
             state=np.array(obs.state, dtype=np.float32),  # a writable copy for torch
-            instruction=obs.instruction, seq=obs.seq, task=obs.task)
+            instruction=obs.instruction, seq=obs.seq, task=obs.task,
+            # The robot's committed actions (real-time chunking); a policy that cannot
+            # condition on that many refuses them with a PolicyInputError, counted below.
+            committed=np.array(obs.committed) if len(obs.committed) else None)
         try:
             chunk = self.policy.infer(observation)
             t1 = time.perf_counter()
@@ -356,7 +359,8 @@ class ServerDaemon:
                 timings["capture_to_actions_ms"] = (time.time_ns() - obs.capture_ns) / 1e6
             msg = wire.Actions(robot=self.cfg.robot, obs_seq=obs.seq,
                                actions=np.asarray(chunk.actions, dtype=np.float32),
-                               timings=timings, server_id=self.server_id)
+                               timings=timings, server_id=self.server_id,
+                               max_committed=int(getattr(self.policy, "max_delay", 0)))
         except (PolicyError, wire.WireError) as e:  # bad input to, or NaN out of, the policy
             n = m.count(f"policy_errors.{type(e).__name__}")
             if n <= 10 or n % 1000 == 0:

@@ -86,11 +86,12 @@ class Rig:
         self.frame_pubs = {c: MessagePublisher(self.zs, keys.frame(ROBOT, c)) for c in CAMS}
         self.daemon.start(self.supervisor)
 
-    def obs(self, seq: int) -> None:
+    def obs(self, seq: int, committed: np.ndarray | None = None) -> None:
+        extra = {} if committed is None else {"committed": committed}
         self.obs_pub.put(wire.Obs(seq=seq, capture_ns=time.time_ns(), robot=ROBOT, task="lift",
                                   instruction="pick up the red cube",
                                   state=np.zeros(9, np.float32), cameras=CAMS, height=SIZE,
-                                  width=SIZE))
+                                  width=SIZE, **extra))
 
     def frame(self, cam: str, frame: wire.Frame, obs_seq: int, capture_ns: int = 0) -> None:
         """Publish ``frame`` as camera ``cam``'s frame of ``obs_seq``, captured now by default."""

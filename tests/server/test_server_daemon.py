@@ -15,7 +15,9 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
+from policy_fixtures import tiny_config
 from server_rig import CAMS, image, small_policy, wait_for
 
 from codec.registry import make_encoder
@@ -199,6 +201,38 @@ def test_the_policy_runs_on_the_newest_observation_only(rig_factory):
     assert rig.metrics.counter("dropped.obs_superseded") == 4
     time.sleep(0.2)
     assert rig.answered() == [0, 5]
+
+
+def test_committed_actions_reach_a_delay_aware_policy_and_are_refused_by_others(
+        rig_factory):
+    """The robot's committed prefix comes back as the chunk's first actions from a policy
+    trained for it (which says how many it takes); a lockstep-only policy refuses it,
+    counted, and keeps serving observations without one."""
+    import torch
+
+    from server.policy.flow import FlowPolicy
+
+    torch.manual_seed(0)
+    aware = FlowPolicy(tiny_config(cameras=CAMS, n_layers=1, flow_steps=2, chunk_size=8,
+                                   max_delay=3)).eval()
+    committed = np.linspace(-0.5, 0.5, 14, dtype=np.float32).reshape(2, 7)
+    enc = make_encoder("jpeg")
+    for policy, seqs in ((aware, (0, 1)), (small_policy(), (0, 1, 2))):
+        rig = rig_factory("jpeg", policy=policy)
+        for seq in seqs:
+            rig.obs(seq, committed if seq == 1 else None)
+            for c in CAMS:
+                rig.frame(c, enc.encode(image(seq)), seq)
+            time.sleep(0.3)
+        if policy is aware:
+            assert wait_for(lambda: rig.answered() == [0, 1])  # noqa: B023
+            answer = rig.actions.all()[1]
+            np.testing.assert_allclose(answer.actions[:2], committed, atol=1e-5)
+            assert answer.max_committed == 3
+        else:
+            assert wait_for(lambda: rig.answered() == [0, 2])  # noqa: B023
+            assert rig.metrics.counter("policy_errors.PolicyInputError") == 1
+            assert rig.actions.all()[0].max_committed == 0
 
 
 # ------------------------------------------------------------------ start-up and CLI
