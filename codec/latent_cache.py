@@ -185,7 +185,8 @@ def load(path: pathlib.Path) -> LatentCache:
 def cached(model: SPARC, backbone_hash: str, paths: list[str], stride: int,
            directory: pathlib.Path) -> LatentCache:
     """The cache of these files under this backbone: loaded when on disk, else built."""
-    path = pathlib.Path(directory) / f"latents-{source_key(paths, stride, backbone_hash)}.safetensors"
+    key = source_key(paths, stride, backbone_hash)
+    path = pathlib.Path(directory) / f"latents-{key}.safetensors"
     if path.exists():
         log.info("latent cache %s", path)
         return load(path)

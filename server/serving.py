@@ -25,7 +25,7 @@ log = logging.getLogger(__name__)
 
 POLICIES = ("default",)
 # Options of the default policy that change inference only (not the weights).
-INFERENCE_OPTIONS = ("flow_steps", "seed")
+INFERENCE_OPTIONS = ("flow_steps", "seed", "guidance", "guidance_beta")
 
 
 class PolicyNotFound(ConfigError):

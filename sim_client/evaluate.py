@@ -139,7 +139,7 @@ def run_episode(env, policy, seed: int, execute: int, max_steps: int,
         # Index i of a chunk is the action due i steps after its observation.
         committed = None if previous is None else previous[execute:execute + delay]
         if committed is not None and pass_committed:
-            obs = dataclasses.replace(obs, committed=committed)
+            obs = dataclasses.replace(obs, committed=committed, previous=previous[execute:])
         chunk = policy.infer(obs)
         infer_ms.append(chunk.timings.get("infer_ms", 0.0))
         if committed is None:
@@ -161,14 +161,12 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(policy_path: str, threads: int, codec: str | None,
-                 options: dict[str, Any]) -> None:
+                 options: dict[str, Any], guidance: str) -> None:
     """A worker process of ``--workers``: its own policy, codec streams and sims."""
     import torch
 
-    from server.policy import load_policy
-
     torch.set_num_threads(max(1, threads))
-    policy = load_policy(policy_path)
+    policy = load_eval_policy(policy_path, guidance)
     _WORKER.update(policy=policy, envs={},
                    streams=CodecStreams(codec, options, policy.cameras) if codec else None)
 
@@ -188,6 +186,15 @@ def _worker_episode(task: str, seed: int, execute: int, max_steps: int | None, d
     return ep, (streams.bits if streams else []), (streams.payload_bytes if streams else [])
 
 
+def load_eval_policy(path: str, guidance: str = "none"):
+    """The policy to evaluate, with inference-time RTC guidance switched on if asked."""
+    from server.policy import load_policy
+    from server.serving import with_options
+
+    policy = load_policy(path)
+    return with_options(policy, {"guidance": guidance}) if guidance != "none" else policy
+
+
 def _parallel_episodes(task: str, cfg: argparse.Namespace,
                        streams: CodecStreams | None) -> tuple[list[Episode], int]:
     """Episodes of ``task`` over ``cfg.workers`` processes, in seed order; each worker keeps
@@ -202,7 +209,8 @@ def _parallel_episodes(task: str, cfg: argparse.Namespace,
     ctx = multiprocessing.get_context("spawn")  # torch and MuJoCo do not survive fork
     done: dict[int, tuple] = {}
     with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(str(cfg.policy), cfg.threads, codec, options)) as pool:
+                             initargs=(str(cfg.policy), cfg.threads, codec, options,
+                                       cfg.guidance)) as pool:
         futures = {pool.submit(_worker_episode, task, cfg.seed + i, cfg.execute,
                                cfg.max_steps, cfg.delay, cfg.pass_committed): i
                    for i in range(cfg.episodes)}
@@ -292,6 +300,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--committed", choices=("auto", "pass", "drop"), default="auto",
                         help="with --delay, give the policy the actions the robot is committed "
                              "to (auto: when the policy was trained for the delay)")
+    parser.add_argument("--guidance", choices=("none", "rtc"), default="none",
+                        help="with --delay: rtc steers a policy trained without delays towards "
+                             "its committed actions and previous chunk (inference-time RTC)")
     parser.add_argument("--codec", default=None, help="pass every frame through this codec")
     parser.add_argument("--codec-option", action="append", default=[], metavar="KEY=VALUE",
                         help="codec constructor option, repeatable (e.g. quality=50)")
@@ -315,20 +326,21 @@ def _tasks(spec: str) -> list[str]:
 def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     import torch
 
-    from server.policy import load_policy
 
     if args.episodes < 1 or args.execute < 1:
         raise EvalError("--episodes and --execute must be positive")
     tasks = _tasks(args.task)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    policy = load_policy(args.policy)
+    policy = load_eval_policy(args.policy, args.guidance)
     if args.execute > policy.chunk_size:
         raise EvalError(f"--execute {args.execute} exceeds the chunk size {policy.chunk_size}")
     if not 0 <= args.delay <= args.execute or args.execute + args.delay > policy.chunk_size:
         raise EvalError(f"--delay {args.delay} must be in [0, --execute {args.execute}] and "
                         f"leave execute + delay <= the chunk size {policy.chunk_size}")
     max_delay = getattr(policy, "max_delay", 0)
+    if args.guidance == "rtc":
+        max_delay = policy.chunk_size - args.execute  # guidance takes any prefix
     if args.committed == "pass" and args.delay > max_delay:
         raise EvalError(f"--committed pass: the policy conditions on at most {max_delay} "
                         f"committed actions, --delay is {args.delay}")
@@ -345,6 +357,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         "seed": args.seed, "episodes_per_task": args.episodes, "execute": args.execute,
         "image_size": policy.image_size, "lockstep": args.delay == 0, "delay": args.delay,
         "committed_passed": args.pass_committed, "max_delay": getattr(policy, "max_delay", 0),
+        "guidance": args.guidance,
         "wall_s": round(time.perf_counter() - t0, 1),
         "argv": [pathlib.Path(sys.argv[0]).name, *sys.argv[1:]],
         "tasks": results,

@@ -1,6 +1,7 @@
 """`sparc bench sweep`: closed-loop success against bits, for many codec settings.
 
-    sparc bench sweep --codec raw --codec h264:crf=46 --codec sparc:model=codec/zoo/sparc-q1.safetensors \\
+    sparc bench sweep --codec raw --codec h264:crf=46 \\
+        --codec sparc:model=codec/zoo/sparc-q1.safetensors \\
         --task all --episodes 30 --workers 2 --out results/sweep
 
 A cell is one (codec setting, task): ``--episodes`` held-out seeds from ``--seed``,
@@ -26,7 +27,13 @@ import time
 from typing import Any
 
 from server import DEFAULT_POLICY
-from sim_client.evaluate import EvalError, _tasks, evaluate_task, parse_codec_options
+from sim_client.evaluate import (
+    EvalError,
+    _tasks,
+    evaluate_task,
+    load_eval_policy,
+    parse_codec_options,
+)
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +64,8 @@ def slug(spec: str) -> str:
 def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str) -> dict[str, Any]:
     return {"codec": spec, "policy_weights_hash": policy_hash, "seed": args.seed,
             "episodes": args.episodes, "execute": args.execute, "delay": args.delay,
-            "committed": args.committed, "max_steps": args.max_steps}
+            "committed": args.committed, "guidance": args.guidance,
+            "max_steps": args.max_steps}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,6 +80,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--delay", type=int, default=0, help="replayed chunk delay (steps)")
     parser.add_argument("--committed", choices=("auto", "pass", "drop"), default="auto",
                         help="with --delay: give the policy its committed actions")
+    parser.add_argument("--guidance", choices=("none", "rtc"), default="none",
+                        help="with --delay: inference-time RTC guidance")
     parser.add_argument("--max-steps", type=int, default=0, help="0: the task's horizon")
     parser.add_argument("--workers", type=int, default=2, help="parallel episode processes")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
@@ -140,8 +150,6 @@ def plot(rows: list[dict[str, Any]], path: pathlib.Path) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from server.policy import load_policy
-
     if not args.codec:
         raise EvalError("give at least one --codec (e.g. --codec none --codec h264:crf=46)")
     tasks = _tasks(args.task)
@@ -149,8 +157,9 @@ def run(args: argparse.Namespace) -> int:
     for spec in specs:
         parse_codec(spec)
     torch.set_num_threads(max(1, args.threads))
-    policy = load_policy(args.policy)
-    max_delay = getattr(policy, "max_delay", 0)
+    policy = load_eval_policy(args.policy, args.guidance)
+    max_delay = (policy.chunk_size - args.execute if args.guidance == "rtc"
+                 else getattr(policy, "max_delay", 0))
     args.pass_committed = args.delay > 0 and (
         args.committed == "pass" or (args.committed == "auto" and args.delay <= max_delay))
     args.out.mkdir(parents=True, exist_ok=True)

@@ -26,6 +26,9 @@ class Observation:
     # Actions (d, ACTION_DIM) the robot executes from this observation's step on, before
     # the answer can arrive: a delay-aware policy continues from them. None: lockstep.
     committed: np.ndarray | None = None
+    # The rest of the chunk the robot is executing, from this observation's step on (its
+    # first len(committed) rows are the committed ones): inference-time RTC's soft target.
+    previous: np.ndarray | None = None
 
 
 @dataclass

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -79,6 +80,12 @@ class FlowPolicyConfig:
     # Longest committed prefix (actions) the policy was trained to condition on; 0: none
     # (a policy from before delay conditioning, or trained without it).
     max_delay: int = 0
+    # Inference only: "rtc" steers sampling towards the committed prefix and the rest of the
+    # previous chunk by inference-time real-time chunking (Black et al. 2025, arXiv
+    # 2506.07339: vector-Jacobian guidance, exponential prefix weights, weight <= beta),
+    # for policies trained without delays; "none": the committed prefix is conditioned on.
+    guidance: str = "none"
+    guidance_beta: float = 5.0
 
     def delay_weights(self) -> list[float]:
         """Training distribution of the delay d = 0..max_delay: linearly more weight on small
@@ -98,6 +105,9 @@ class FlowPolicyConfig:
                              f"n_heads {self.n_heads}")
         if self.time_beta <= 0:
             raise ValueError(f"time_beta must be positive, got {self.time_beta}")
+        if self.guidance not in ("none", "rtc") or self.guidance_beta <= 0:
+            raise ValueError(f"guidance must be none or rtc with beta > 0, got "
+                             f"{self.guidance!r}, {self.guidance_beta}")
         if not 0 <= int(self.max_delay) < int(self.chunk_size):
             raise ValueError(f"max_delay must be in [0, chunk_size={self.chunk_size}), "
                              f"got {self.max_delay}")
@@ -123,6 +133,16 @@ def _trim_padding(ids: torch.Tensor) -> torch.Tensor:
     saved is a trunk position less at each of the flow steps."""
     used = (ids != 0).any(dim=0).nonzero()
     return ids[:, : int(used.max()) + 1 if len(used) else 1]
+
+
+def prefix_weights(start: int, end: int, total: int) -> torch.Tensor:
+    """RTC's exponential prefix schedule over a chunk of ``total``: 1 before ``start`` (the
+    committed actions), decaying to 0 at ``end`` (where the previous chunk ends), 0 after."""
+    start = min(start, end)
+    i = torch.arange(total, dtype=torch.float64)
+    w = ((start - 1 - i) / (end - start + 1) + 1).clamp(0.0, 1.0)
+    w = w * torch.expm1(w) / (math.e - 1)
+    return torch.where(i >= end, torch.zeros_like(w), w).float()
 
 
 class FlowPolicy(nn.Module, Policy):
@@ -331,6 +351,35 @@ class FlowPolicy(nn.Module, Policy):
             x[:, :d] = clean
         return self.action_norm.denormalize(x).clamp(-1.0, 1.0)
 
+    def sample_guided(self, images: torch.Tensor, state: torch.Tensor,
+                      instruction_ids: torch.Tensor, target: torch.Tensor, delay: int,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+        """Inference-time RTC: Euler steps whose velocity is corrected towards ``target``
+        (B, n, action_dim) raw, the previous chunk from this step on, by the vector-Jacobian
+        product of the weighted error of the predicted clean chunk. Weights: 1 on the
+        ``delay`` committed actions, decaying exponentially to 0 at n, 0 beyond."""
+        obs_tokens, pad = self.encode_observation(images, state, instruction_ids)
+        b, c, a = images.shape[0], self.config.chunk_size, self.config.action_dim
+        n = min(int(target.shape[1]), c)
+        y = torch.zeros((b, c, a), dtype=obs_tokens.dtype, device=obs_tokens.device)
+        y[:, :n] = self.action_norm.normalize(target[:, :n].to(y))
+        w = prefix_weights(delay, n, c).to(y)[None, :, None]
+        beta = self.config.guidance_beta
+        x = torch.randn((b, c, a), generator=generator).to(obs_tokens)
+        dt = 1.0 / self.config.flow_steps
+        obs_tokens = obs_tokens.detach()
+        for i in range(self.config.flow_steps):
+            t = i * dt
+            with torch.enable_grad():
+                xg = x.detach().requires_grad_(True)
+                v = self.velocity(obs_tokens, pad, xg, torch.full((b,), t, device=x.device))
+                x1 = xg + (1.0 - t) * v
+                (g,) = torch.autograd.grad(x1, xg, grad_outputs=(y - x1).detach() * w)
+            inv_r2 = (t**2 + (1 - t) ** 2) / (1 - t) ** 2
+            weight = min(((1 - t) / t if t > 0 else beta) * inv_r2, beta)
+            x = x + dt * (v.detach() + weight * g)
+        return self.action_norm.denormalize(x).clamp(-1.0, 1.0)
+
     def check_committed(self, committed: np.ndarray | None) -> np.ndarray | None:
         """The observation's committed prefix as (d, action_dim) float32, refused when this
         policy cannot condition on it (trained without delays, or d > max_delay)."""
@@ -357,14 +406,20 @@ class FlowPolicy(nn.Module, Policy):
         state = torch.as_tensor(np.asarray(observation.state, dtype=np.float32),
                                 device=self.device)[None]
         ids = self.tokenize([observation.instruction])
-        committed = self.check_committed(observation.committed)
-        if committed is not None:
-            committed = torch.from_numpy(committed).to(self.device)[None]
         generator = torch.Generator().manual_seed(self.config.seed)
         was_training = self.training
         self.eval()
         try:
-            actions = self.sample(images, state, ids, generator, committed)[0]
+            if self.config.guidance == "rtc" and observation.previous is not None:
+                d = 0 if observation.committed is None else len(observation.committed)
+                target = torch.from_numpy(np.asarray(observation.previous, np.float32))
+                actions = self.sample_guided(images, state, ids, target.to(self.device)[None],
+                                             d, generator)[0]
+            else:
+                committed = self.check_committed(observation.committed)
+                if committed is not None:
+                    committed = torch.from_numpy(committed).to(self.device)[None]
+                actions = self.sample(images, state, ids, generator, committed)[0]
         finally:
             self.train(was_training)
         return ActionChunk(

@@ -23,7 +23,7 @@ def delay_policy() -> FlowPolicy:
 def test_delay_weights_favour_small_delays_and_sum_to_one():
     w = tiny_config(max_delay=4).delay_weights()
     assert len(w) == 5 and abs(sum(w) - 1) < 1e-9
-    assert all(a > b for a, b in zip(w, w[1:]))
+    assert all(a > b for a, b in zip(w, w[1:], strict=False))
     assert tiny_config().delay_weights() == [1.0]
 
 
@@ -113,3 +113,28 @@ def test_training_with_delays_learns_to_continue_the_committed_prefix(delay_poli
         errors_with.append((with_prefix - target).abs().mean().item())
         errors_without.append((without - target).abs().mean().item())
     assert np.mean(errors_with) < 0.5 * np.mean(errors_without), (errors_with, errors_without)
+
+
+def test_rtc_prefix_weights_follow_the_papers_exponential_schedule():
+    from server.policy.flow import prefix_weights
+
+    w = prefix_weights(2, 6, 10).tolist()
+    assert w[:2] == [1.0, 1.0] and w[6:] == [0.0] * 4
+    assert w[2] == pytest.approx(0.8 * np.expm1(0.8) / (np.e - 1), rel=1e-6)
+    assert all(a > b for a, b in zip(w[1:6], w[2:7], strict=True))
+    assert prefix_weights(0, 0, 4).tolist() == [0.0] * 4  # nothing to follow
+
+
+def test_rtc_guidance_steers_an_untrained_policy_towards_the_previous_chunk(policy):
+    obs = observation()
+    previous = np.full((8, ACTION_DIM), 0.5, np.float32)
+    free = policy.infer(obs).actions
+    guided = dataclasses.replace(policy.config, guidance="rtc")
+    policy.config = guided
+    chunk = policy.infer(dataclasses.replace(obs, committed=previous[:3],
+                                             previous=previous)).actions
+    assert np.abs(chunk[:3] - 0.5).mean() < 0.5 * np.abs(free[:3] - 0.5).mean()
+    # Without a previous chunk (the episode's first observation) it samples as before.
+    np.testing.assert_allclose(policy.infer(obs).actions, free, atol=1e-6)
+    with pytest.raises(ValueError, match="guidance"):
+        dataclasses.replace(guided, guidance="bogus").validate()
