@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "frame": ("sim_client.frame", "render one camera frame of a task to an image file"),
     "experts": ("sim_client.expert_eval", "measure scripted-expert success rates"),
     "eval": ("sim_client.evaluate", "closed-loop policy success per task (lockstep)"),
+    "eval-table": ("sim_client.eval_table", "one markdown table of `sparc eval --json` reports "
+                   "(task x delay x method)"),
     "eval-codec": ("server.codec_eval", "learned codecs offline on held-out frames: bytes, "
                    "PSNR, masks, action distortion, bit maps"),
     "export policy": ("server.policy.export", "ship a trained policy and its eval to the zoo"),

@@ -1,0 +1,61 @@
+"""`sparc eval-table`: one markdown table from `sparc eval --json` reports.
+
+    sparc eval-table results/rtc/*.json --out results/rtc/TABLE.md
+
+Rows are tasks, columns (delay, method, policy): success k/n with its Wilson 95 %
+interval. The method says how the delay was handled: ``lockstep`` (no delay),
+``naive`` (the chunk used as it comes), ``trained`` (training-time real-time
+chunking: the committed actions conditioned on) or ``rtc`` (inference-time
+guidance). Every figure comes from the reports; the table says which file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+
+def method(report: dict) -> str:
+    if not report.get("delay"):
+        return "lockstep"
+    if report.get("guidance") == "rtc":
+        return "rtc"
+    return "trained" if report.get("committed_passed") else "naive"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("reports", nargs="+", type=pathlib.Path, help="`sparc eval --json` files")
+    parser.add_argument("--out", type=pathlib.Path, default=None, help="also write it here")
+
+
+def table(paths: list[pathlib.Path]) -> str:
+    columns, cells, tasks = [], {}, []
+    for path in paths:
+        report = json.loads(path.read_text())
+        col = (int(report.get("delay", 0)), method(report), report["weights_hash"][:8])
+        if col not in columns:
+            columns.append(col)
+        for task, r in report["tasks"].items():
+            if task not in tasks:
+                tasks.append(task)
+            lo, hi = r["wilson95"]
+            cells[(task, col)] = (f"{r['successes']}/{r['episodes']} "
+                                  f"[{100 * lo:.0f}–{100 * hi:.0f}]")
+            cells[("file", col)] = path.name
+    columns.sort()
+    head = ["task", *(f"d={d} {m} ({h})" for d, m, h in columns)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for task in [*tasks, "file"]:
+        lines.append("| " + " | ".join([task, *(cells.get((task, c), "–") for c in columns)])
+                     + " |")
+    return "\n".join(lines) + "\n"
+
+
+def run(args: argparse.Namespace) -> int:
+    text = table(args.reports)
+    print(text, end="")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+    return 0

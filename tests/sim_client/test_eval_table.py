@@ -1,0 +1,26 @@
+"""`sparc eval-table`: methods named from the reports, one column each."""
+
+import json
+
+from sim_client.eval_table import method, table
+
+
+def _report(path, delay, committed, guidance, k):
+    path.write_text(json.dumps({
+        "delay": delay, "committed_passed": committed, "guidance": guidance,
+        "weights_hash": "abcdef0123", "tasks": {"lift": {
+            "successes": k, "episodes": 10, "wilson95": [0.1, 0.9]}}}))
+    return path
+
+
+def test_columns_by_delay_and_method(tmp_path):
+    paths = [_report(tmp_path / "a.json", 4, False, "none", 3),
+             _report(tmp_path / "b.json", 0, False, "none", 9),
+             _report(tmp_path / "c.json", 4, True, "none", 8),
+             _report(tmp_path / "d.json", 4, True, "rtc", 6)]
+    assert [method(json.loads(p.read_text())) for p in paths] == [
+        "naive", "lockstep", "trained", "rtc"]
+    lines = table(paths).splitlines()
+    assert lines[0].startswith("| task | d=0 lockstep (abcdef01) | d=4 naive")
+    assert lines[2] == "| lift | 9/10 [10–90] | 3/10 [10–90] | 6/10 [10–90] | 8/10 [10–90] |"
+    assert lines[3].endswith("| b.json | a.json | d.json | c.json |")
