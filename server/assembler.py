@@ -8,9 +8,17 @@ observation is complete when every camera it names has a decoded image.
 Frames are decoded even for observations that can no longer be served (an
 older one, one whose other camera failed): a stream decoder's memory must see
 every frame. Only the images are thrown away. When an observation completes,
-every incomplete one that arrived before it is dropped: each camera has
-decoded past it, so it can never complete. Not thread-safe: the server's
+every incomplete older one (a smaller seq; seqs only grow) is dropped: each
+camera has decoded past it, so it can never complete. An older one that arrived
+later (reordered on the way) does not take a newer one down with it. Not thread-safe: the server's
 decode thread owns it.
+
+A frame whose observation was lost on the way would block its camera's queue
+until it expired (``max_age_s``, seconds: dozens of observations). So once a
+later frame of the same camera, whose observation is known, has waited behind
+it for ``LOST_OBS_AFTER_S``, the head frame is given up (``frame_obs_lost``); the
+next frame then meets a stream gap and the server asks for a refresh at once.
+The grace leaves room for an observation that is only reordered behind its frames.
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ from sparc_stream import wire
 
 MAX_RECORDS = 256  # observations remembered at once (their state decodes late frames)
 MAX_QUEUED = 32  # frames queued per camera, waiting for their observation
+LOST_OBS_AFTER_S = 0.03  # a decodable frame waits this long behind one whose obs is lost
 
 
 @dataclass
@@ -86,8 +95,13 @@ class Assembler:
         if rec is not None and rec.first_frame is None:
             rec.first_frame = arrival.received
 
-    def next_decodable(self) -> tuple[str, Arrival, wire.Obs] | None:
-        """The head frame of some camera whose observation is known, taken off its queue."""
+    def next_decodable(self, now: float | None = None) -> tuple[str, Arrival, wire.Obs] | None:
+        """The head frame of some camera whose observation is known, taken off its queue.
+
+        With ``now``, head frames whose observation is lost are given up first.
+        """
+        if now is not None:
+            self._give_up_lost(now)
         for cam, queue in self._queues.items():
             if queue and queue[0].frame.obs_seq in self._records:
                 arrival = queue.popleft()
@@ -96,6 +110,25 @@ class Assembler:
                     rec.first_frame = arrival.received
                 return cam, arrival, rec.obs
         return None
+
+    def blocked(self) -> bool:
+        """Whether some camera's head frame waits for an observation while a later one could
+        decode (the caller then polls ``next_decodable(now)`` more often)."""
+        return any(self._blocked_since(q) is not None for q in self._queues.values())
+
+    def _blocked_since(self, queue: collections.deque[Arrival]) -> float | None:
+        if not queue or queue[0].frame.obs_seq in self._records:
+            return None
+        head = queue[0].frame.obs_seq
+        return next((a.received for a in queue
+                     if a.frame.obs_seq > head and a.frame.obs_seq in self._records), None)
+
+    def _give_up_lost(self, now: float) -> None:
+        for cam, queue in self._queues.items():
+            while (since := self._blocked_since(queue)) is not None and (
+                    now - since >= LOST_OBS_AFTER_S):
+                queue.popleft()
+                self.dropped[f"frame_obs_lost.{cam}"] += 1
 
     def decoded(self, camera: str, obs_seq: int, image: np.ndarray,
                 timings: dict[str, float], now: float) -> Complete | None:
@@ -141,10 +174,8 @@ class Assembler:
         return sum(len(q) for q in self._queues.values())
 
     def _drop_older_than(self, obs_seq: int) -> None:
-        for seq, rec in self._records.items():
-            if seq == obs_seq:
-                break  # records are in arrival order
-            if rec.state == "open":
+        for seq, rec in self._records.items():  # in arrival order, which reordering upsets
+            if seq < obs_seq and rec.state == "open":
                 rec.state = "dead"
                 rec.images.clear()
                 self.dropped["obs_incomplete"] += 1

@@ -58,7 +58,7 @@ from codec.api import (
     StreamGap,
 )
 from codec.streams import open_decoders
-from server.assembler import Arrival, Assembler, Complete
+from server.assembler import LOST_OBS_AFTER_S, Arrival, Assembler, Complete
 from server.policy.base import Policy, PolicyError
 from server.recording import ServerRecorder
 from server.serving import LatestSlot, check_cameras, load_serving_policy
@@ -189,12 +189,15 @@ class ServerDaemon:
     def _decode_loop(self, stop: threading.Event) -> None:
         next_expire = time.perf_counter()
         while not stop.is_set():
-            item = self._inbox.get(timeout=EXPIRE_EVERY_S)
+            # A queue blocked by a lost observation is given up within LOST_OBS_AFTER_S:
+            # poll at that grain while one is.
+            wait = LOST_OBS_AFTER_S / 3 if self._assembler.blocked() else EXPIRE_EVERY_S
+            item = self._inbox.get(timeout=wait)
             if item is not None and item[0] == "obs":
                 self._assembler.add_obs(item[1], item[2])
             elif item is not None:
                 self._assembler.add_frame(item[1], item[2])
-            while (ready := self._assembler.next_decodable()) is not None:
+            while (ready := self._assembler.next_decodable(time.perf_counter())) is not None:
                 self._decode(*ready)
             if time.perf_counter() >= next_expire:
                 self._expire()

@@ -6,7 +6,7 @@ import threading
 
 import numpy as np
 
-from server.assembler import MAX_QUEUED, Arrival, Assembler
+from server.assembler import LOST_OBS_AFTER_S, MAX_QUEUED, Arrival, Assembler
 from server.serving import LatestSlot
 from sparc_stream import wire
 
@@ -132,3 +132,26 @@ def test_the_slot_wakes_a_waiting_reader():
     slot.put("obs")
     reader.join(5.0)
     assert got == ["obs"]
+
+
+def test_a_frame_whose_obs_was_lost_stops_blocking_its_camera():
+    a = Assembler(CAMS, max_age_s=10.0)
+    a.add_frame(CAMS[0], arrival(CAMS[0], 0, obs_seq=10, at=0.0))  # obs 10 is lost
+    a.add_obs(obs(11), now=0.05)
+    a.add_frame(CAMS[0], arrival(CAMS[0], 1, obs_seq=11, at=0.06))
+    assert a.blocked() and drain(a) == []
+    assert a.next_decodable(now=0.06 + LOST_OBS_AFTER_S / 2) is None  # it may be reordered
+    got = a.next_decodable(now=0.06 + LOST_OBS_AFTER_S)
+    assert (got[0], got[1].frame.seq, got[2].seq) == (CAMS[0], 1, 11)
+    assert a.dropped["frame_obs_lost.agentview"] == 1 and not a.blocked()
+
+
+def test_a_reordered_older_obs_does_not_drop_a_newer_one():
+    a = Assembler(CAMS, max_age_s=1.0)
+    a.add_obs(obs(2), now=0.0)
+    a.add_obs(obs(1), now=0.0)  # overtaken on the way
+    for seq in (1, 2):
+        a.decoded(CAMS[0], seq, image(seq), {}, now=0.0)
+    assert a.decoded(CAMS[1], 1, image(1), {}, now=0.0).obs.seq == 1
+    assert a.decoded(CAMS[1], 2, image(2), {}, now=0.0).obs.seq == 2
+    assert a.dropped["obs_incomplete"] == 0
