@@ -36,6 +36,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "server": ("server.daemon", "server daemon: decode frames, run the policy, publish actions"),
     "sim": ("sim_client.daemon", "robosuite sim client with an async action queue"),
     "demo": ("sparc_stream.demo", "local demo: sim + edge + server on loopback"),
+    "relay": ("sparc_stream.relay", "fault-injecting relay between the edge's and the server's "
+              "Zenoh sessions (drop, duplicate, reorder, delay, corrupt)"),
     "router": ("sparc_stream.router", "a Zenoh router (where no zenohd binary is installed)"),
 }
 

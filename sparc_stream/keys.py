@@ -99,6 +99,14 @@ def all_telemetry() -> str:
     return f"{PREFIX}/*/telemetry"
 
 
+def of_kind(robot: str, kind: str) -> str:
+    """Every key of one kind for ``robot`` (``"*"``: every robot), e.g. ``sparc/*/frame/*``."""
+    if kind not in KINDS:
+        raise InvalidKey(f"{kind!r} is not one of the kinds {KINDS}")
+    tail = "/*" if kind in _PER_CAMERA or kind == "alive" else ""
+    return f"{PREFIX}/{_robot_or_any(robot)}/{kind}{tail}"
+
+
 def robot_all(robot: str = "*") -> str:
     """Everything about one robot (how servers scale out by key expression)."""
     return f"{PREFIX}/{_robot_or_any(robot)}/**"

@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+import pytest
 import torch
 
 from codec.baselines.synthetic import synthetic_frame
@@ -183,3 +184,12 @@ class Robot:
             s.undeclare()
         for p in (*self._raw.values(), self._obs):
             p.close()
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Torch on one thread for the test (the daemons' coders share this process)."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)

@@ -12,7 +12,6 @@ import threading
 
 import numpy as np
 import pytest
-import torch
 from stream_fixtures import (
     CAMERAS,
     ROBOT,
@@ -24,6 +23,7 @@ from stream_fixtures import (
     edge_heard_server,
     frame_of,
     local,
+    one_torch_thread,  # noqa: F401  (a fixture)
     state_of,
     tiny_policy,
     wait_for,
@@ -35,13 +35,7 @@ from server.daemon import main as server_main
 from sparc_stream import keys, session
 from sparc_stream.telemetry import Metrics
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 class Wiretap:

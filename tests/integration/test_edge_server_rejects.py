@@ -15,7 +15,6 @@ import logging
 import msgpack
 import numpy as np
 import pytest
-import torch
 from stream_fixtures import (
     CAMERAS,
     ROBOT,
@@ -26,6 +25,7 @@ from stream_fixtures import (
     edge_heard_server,
     frame_of,
     local,
+    one_torch_thread,  # noqa: F401  (a fixture)
     state_of,
     tiny_policy,
     wait_for,
@@ -36,13 +36,7 @@ from edge.daemon import main as edge_main
 from server.daemon import main as server_main
 from sparc_stream import keys, session, wire
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,6 @@ import subprocess
 import sys
 
 import pytest
-import torch
 from stream_fixtures import (
     CAMERAS,
     Daemon,
@@ -23,6 +22,7 @@ from stream_fixtures import (
     Robot,
     edge_heard_server,
     local,
+    one_torch_thread,  # noqa: F401  (a fixture)
     tiny_policy,
     wait_for,
 )
@@ -35,12 +35,7 @@ CODEC = "h264"
 RESUME_WITHIN = 4  # observations after the new server is up
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def resumed_at(robot: Robot, first: int, limit: int) -> int | None:
