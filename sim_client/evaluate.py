@@ -69,13 +69,16 @@ class CodecStreams:
     """One encoder/decoder pair per camera, opened as the edge and the server open theirs."""
 
     def __init__(self, name: str, options: dict[str, Any], cameras: tuple[str, ...]):
+        """``options`` may hold ``weights``: a learned codec's zoo name or .safetensors."""
         from codec.api import CodecError
         from codec.streams import open_decoders, open_encoders, split_options
 
+        rest = {k: v for k, v in options.items() if k != "weights"}
+        weights = str(options.get("weights", ""))
         try:
-            enc_options, dec_options = split_options(name, options)
-            self.encoders = open_encoders(name, cameras, enc_options)
-            self.decoders = open_decoders(name, cameras, dec_options)
+            enc_options, dec_options = split_options(name, rest)
+            self.encoders = open_encoders(name, cameras, enc_options, weights)
+            self.decoders = open_decoders(name, cameras, dec_options, weights)
         except CodecError as e:
             raise EvalError(str(e)) from e
         self.name, self.options = name, options

@@ -1,7 +1,7 @@
 """`sparc bench sweep`: closed-loop success against bits, for many codec settings.
 
     sparc bench sweep --codec raw --codec h264:crf=46 \\
-        --codec sparc:model=codec/zoo/sparc-q1.safetensors \\
+        --codec sparc:weights=codec/zoo/sparc-q1.safetensors \\
         --task all --episodes 30 --workers 2 --out results/sweep
 
 A cell is one (codec setting, task): ``--episodes`` held-out seeds from ``--seed``,
@@ -50,7 +50,7 @@ def parse_codec(spec: str) -> tuple[str | None, dict[str, Any]]:
 def family(spec: str) -> str:
     """The line a setting belongs to in the plot: the codec, or the zoo model's ladder."""
     name, options = parse_codec(spec)
-    model = str(options.get("model", ""))
+    model = str(options.get("weights", ""))
     if model:
         stem = pathlib.Path(model).stem
         return re.sub(r"-q\d+$", "", stem)
@@ -71,7 +71,7 @@ def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str) -> dict[str
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--codec", action="append", default=[], metavar="NAME[:K=V,...]",
                         help="a codec setting, repeatable (none = frames untouched; "
-                             "learned models by model=PATH)")
+                             "learned models by weights=PATH)")
     parser.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy checkpoint")
     parser.add_argument("--task", default="all", help="lift, stack, pickplacecan, a list, all")
     parser.add_argument("--episodes", type=int, default=30, help="seeds per cell")

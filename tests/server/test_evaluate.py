@@ -155,3 +155,13 @@ def test_delayed_replay_executes_the_committed_prefix_then_the_new_chunk(delay):
         # Step s + i of a chunk observed at step s is its index i; the first chunk is awaited.
         assert env.actions == [0, 1, 2, 3, 4, 5, 102, 103, 104, 105, 202, 203]
         assert policy.committed == [None, [4, 5], [104, 105]]
+
+
+def test_codec_streams_open_the_weights_they_are_given():
+    from codec.zoo import load
+    from sim_client.evaluate import CodecStreams
+
+    streams = CodecStreams("hyperprior", {"weights": "hyperprior"}, ("agentview",))
+    assert streams.encoders["agentview"].model_id == load("hyperprior").model_id
+    with pytest.raises(EvalError, match="no-such-model"):
+        CodecStreams("hyperprior", {"weights": "no-such-model"}, ("agentview",))

@@ -13,8 +13,8 @@ from sim_client.sweep import family, gather, parse_codec, plot, slug
 def test_codec_specs_parse_into_a_name_and_yaml_options():
     assert parse_codec("h264:crf=46,gop=8") == ("h264", {"crf": 46, "gop": 8})
     assert parse_codec("none") == (None, {})
-    assert parse_codec("sparc:model=codec/zoo/sparc-q2.safetensors") == (
-        "sparc", {"model": "codec/zoo/sparc-q2.safetensors"})
+    assert parse_codec("sparc:weights=codec/zoo/sparc-q2.safetensors") == (
+        "sparc", {"weights": "codec/zoo/sparc-q2.safetensors"})
     with pytest.raises(EvalError):
         parse_codec(":crf=3")
     with pytest.raises(EvalError):
@@ -22,12 +22,12 @@ def test_codec_specs_parse_into_a_name_and_yaml_options():
 
 
 def test_ladder_points_share_a_family_and_settings_a_file_name():
-    assert family("sparc:model=codec/zoo/sparc-q1.safetensors") == "sparc"
-    assert family("sparc:model=codec/zoo/sparc-q3.safetensors") == "sparc"
+    assert family("sparc:weights=codec/zoo/sparc-q1.safetensors") == "sparc"
+    assert family("sparc:weights=codec/zoo/sparc-q3.safetensors") == "sparc"
     assert family("hyperprior") == "hyperprior"
     assert family("jpeg:quality=5") == "jpeg"
-    assert slug("sparc:model=codec/zoo/sparc-q1.safetensors") == \
-        "sparc_model=codec_zoo_sparc-q1.safetensors"
+    assert slug("sparc:weights=codec/zoo/sparc-q1.safetensors") == \
+        "sparc_weights=codec_zoo_sparc-q1.safetensors"
 
 
 def test_finished_cells_are_gathered_and_plotted(tmp_path):
