@@ -1,7 +1,9 @@
 """The model zoo: learned codecs by name, shipped as safetensors plus a JSON manifest.
 
-``load("sparc")`` loads ``codec/zoo/sparc.safetensors`` with its manifest
-``codec/zoo/sparc.json`` (config, how it was trained, what it scores). A path to a
+``load("hyperprior")`` loads ``codec/zoo/hyperprior.safetensors`` with its manifest
+``codec/zoo/hyperprior.json`` (config, how it was trained, what it scores); a
+manifest holding only ``{"alias": NAME}`` (``sparc``: the default point of the
+``sparc-q*`` ladder) loads that model instead. A path to a
 ``.safetensors`` file loads that file and the ``.json`` beside it. Either way the
 weights must hash to the manifest's ``weights_hash``: a missing, mistyped or
 tampered file is an error that names the path, never a model that "works" on
@@ -98,7 +100,27 @@ def weights_path(name_or_path: str) -> pathlib.Path:
     return ZOO_DIR / f"{name_or_path}.safetensors"
 
 
-def load(name_or_path: str = "sparc") -> LoadedModel:
+def alias_of(name: str) -> str | None:
+    """The zoo name a ``codec/zoo/<name>.json`` alias manifest points at, if it is one.
+
+    ``sparc`` is the default point of the SPARC ladder (``sparc-q*``): an alias, so the
+    default can move along the ladder without shipping the same weights twice."""
+    manifest = ZOO_DIR / f"{name}.json"
+    if pathlib.Path(name).suffix or not manifest.is_file():
+        return None
+    try:
+        target = json.loads(manifest.read_text()).get("alias")
+    except ValueError as e:
+        raise ModelNotFound(f"{manifest}: not a codec manifest ({e})") from e
+    return str(target) if target else None
+
+
+def load(name_or_path: str = "sparc", _seen: tuple[str, ...] = ()) -> LoadedModel:
+    target = alias_of(name_or_path)
+    if target is not None:
+        if target in _seen or target == name_or_path:
+            raise ModelNotFound(f"zoo alias loop: {' -> '.join((*_seen, name_or_path, target))}")
+        return load(target, (*_seen, name_or_path))
     path = weights_path(name_or_path)
     if not path.is_file():
         shipped = sorted(p.stem for p in ZOO_DIR.glob("*.safetensors"))

@@ -24,7 +24,7 @@ def saved(tmp_path_factory):
     return path, want
 
 
-@pytest.mark.parametrize("name", ["hyperprior", "sparc"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in ZOO_DIR.glob("*.safetensors")))
 def test_the_shipped_models_hash_to_their_manifests(name):
     lm = load(name)
     manifest = json.loads((ZOO_DIR / f"{name}.json").read_text())
@@ -84,3 +84,12 @@ def test_a_manifest_without_a_hash_or_a_garbage_file_is_refused(saved, tmp_path)
     junk.with_suffix(".json").write_text(path.with_suffix(".json").read_text())
     with pytest.raises(ModelNotFound, match="junk.safetensors: not a safetensors file"):
         load(str(junk))
+
+
+def test_the_default_sparc_is_an_alias_of_a_trained_ladder_point():
+    from codec.zoo import alias_of, load
+
+    target = alias_of("sparc")
+    assert target is not None and target.startswith("sparc-q")
+    assert load("sparc").weights_hash == load(target).weights_hash
+    assert alias_of("hyperprior") is None

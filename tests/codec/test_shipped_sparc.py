@@ -1,0 +1,37 @@
+"""The shipped SPARC model is trained: on a real PickPlaceCan frame it masks latent
+entries, so it writes other (fewer) bytes than its backbone, and decodes them exactly."""
+
+from __future__ import annotations
+
+import pathlib
+
+import cv2
+import numpy as np
+import pytest
+
+from codec.learned import HyperpriorEncoder, SparcDecoder, SparcEncoder
+from codec.zoo import load
+
+FRAME = pathlib.Path(__file__).parent.parent / "data" / "pickplacecan_agentview.png"
+
+
+@pytest.fixture(scope="module")
+def frame() -> np.ndarray:
+    image = cv2.imread(str(FRAME), cv2.IMREAD_COLOR)
+    assert image is not None, FRAME
+    return np.ascontiguousarray(image[:, :, ::-1])  # `sparc frame` writes RGB as PNG
+
+
+def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame):
+    sparc, backbone = load("sparc"), load("hyperprior")
+    assert sparc.manifest["selector_trained"] is True
+    state = np.zeros(9, np.float32)
+    masked = SparcEncoder(sparc, camera="agentview").encode(frame, state)
+    plain = HyperpriorEncoder(backbone, camera="agentview").encode(frame)
+    assert masked.payload != plain.payload
+    assert masked.latent_bytes < 0.8 * plain.latent_bytes, (masked.latent_bytes,
+                                                             plain.latent_bytes)
+    assert masked.timings["coded_symbols"] < 0.8 * masked.timings["total_symbols"]
+    decoded = SparcDecoder(sparc, camera="agentview").decode(masked, state)
+    own, _ = sparc.model.reconstruct(frame, None, state, 0)
+    np.testing.assert_array_equal(decoded, own)
