@@ -2,7 +2,8 @@
 
     sparc eval-table results/rtc/*.json --out results/rtc/TABLE.md
 
-Rows are tasks, columns (delay, method, policy): success k/n with its Wilson 95 %
+Rows are tasks, columns (delay, method, policy, actions executed per chunk when not
+the default 8): success k/n with its Wilson 95 %
 interval. The method says how the delay was handled: ``lockstep`` (no delay),
 ``naive`` (the chunk used as it comes), ``trained`` (training-time real-time
 chunking: the committed actions conditioned on) or ``rtc`` (inference-time
@@ -33,7 +34,8 @@ def table(paths: list[pathlib.Path]) -> str:
     columns, cells, tasks = [], {}, []
     for path in paths:
         report = json.loads(path.read_text())
-        col = (int(report.get("delay", 0)), method(report), report["weights_hash"][:8])
+        col = (int(report.get("delay", 0)), method(report), report["weights_hash"][:8],
+               int(report.get("execute", 8)))
         if col not in columns:
             columns.append(col)
         for task, r in report["tasks"].items():
@@ -44,7 +46,8 @@ def table(paths: list[pathlib.Path]) -> str:
                                   f"[{100 * lo:.0f}–{100 * hi:.0f}]")
             cells[("file", col)] = path.name
     columns.sort()
-    head = ["task", *(f"d={d} {m} ({h})" for d, m, h in columns)]
+    head = ["task", *(f"d={d} {m} ({h})" + (f" execute {e}" if e != 8 else "")
+                      for d, m, h, e in columns)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for task in [*tasks, "file"]:
         lines.append("| " + " | ".join([task, *(cells.get((task, c), "–") for c in columns)])
