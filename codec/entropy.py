@@ -187,9 +187,10 @@ class EntropyBottleneck(nn.Module):
 
     def decompress(self, data: bytes, shape: tuple[int, ...]) -> np.ndarray:
         probs = self._probabilities(shape)
-        dec = constriction.stream.stack.AnsCoder(bytes_to_words(data))
         model = constriction.stream.model.Categorical(perfect=False)
         try:
+            # The coder refuses some hostile words already when built (a last word of 0).
+            dec = constriction.stream.stack.AnsCoder(bytes_to_words(data))
             s = dec.decode(model, probs)
         except (ValueError, RuntimeError) as e:
             raise CorruptPayload(f"hyper-latent bitstream does not decode: {e}") from e
@@ -278,10 +279,10 @@ class GaussianConditional(nn.Module):
         self._require()
         if indexes.size == 0:
             return np.zeros(0, dtype=np.int64)
-        dec = constriction.stream.stack.AnsCoder(bytes_to_words(data))
         model = constriction.stream.model.QuantizedGaussian(-self.tail, self.tail)
         means = np.zeros(indexes.size, dtype=np.float64)
         try:
+            dec = constriction.stream.stack.AnsCoder(bytes_to_words(data))
             s = dec.decode(model, means, self._stds(indexes))
         except (ValueError, RuntimeError) as e:
             raise CorruptPayload(f"latent bitstream does not decode: {e}") from e

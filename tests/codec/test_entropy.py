@@ -78,3 +78,16 @@ def test_lower_bound_gradient_only_pushes_clamped_values_up():
     # d(loss)/dy = [+1, -1, +1]: descent lowers x[0] (blocked), raises x[1] (passes).
     (y * torch.tensor([1.0, -1.0, 1.0])).sum().backward()
     assert x.grad.tolist() == [0.0, -1.0, 1.0]
+
+
+def test_words_the_ans_coder_refuses_when_built_are_corrupt_payloads():
+    """Found by the fuzzer: a bitstream whose last word is 0 fails in the coder's
+    constructor, before decoding; it must still be a typed CorruptPayload."""
+    eb = EntropyBottleneck(4)
+    eb.update()
+    with pytest.raises(CorruptPayload):
+        eb.decompress(b"\x00\x00\x00\x00", (1, 4, 1, 1))
+    gc = GaussianConditional()
+    gc.update()
+    with pytest.raises(CorruptPayload):
+        gc.decompress(b"\x01\x00\x00\x00\x00\x00\x00\x00", np.zeros(3, np.int16))
