@@ -87,6 +87,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("results/sweep"),
                         help="one JSON per cell here, plus sweep.json/.csv/.png")
+    parser.add_argument("--gather-only", action="store_true",
+                        help="measure nothing: gather the cells already in --out into "
+                             "sweep.json/.csv/.png (cells not measured yet are left out)")
 
 
 def run_cell(args: argparse.Namespace, policy, spec: str, task: str) -> dict[str, Any]:
@@ -170,6 +173,9 @@ def run(args: argparse.Namespace) -> int:
             key = _cell_key(args, policy.weights_hash, spec)
             if path.exists() and json.loads(path.read_text()).get("key") == key:
                 log.info("cell %s / %s: done before, kept", spec, task)
+                continue
+            if args.gather_only:
+                log.info("cell %s / %s: not measured (--gather-only)", spec, task)
                 continue
             result = run_cell(args, policy, spec, task)
             measured += result["episodes"]
