@@ -61,8 +61,12 @@ def slug(spec: str) -> str:
     return re.sub(r"[^A-Za-z0-9._=-]+", "_", spec).strip("_") or "none"
 
 
-def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str) -> dict[str, Any]:
-    return {"codec": spec, "policy_weights_hash": policy_hash, "seed": args.seed,
+def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str,
+              codec_hash: str) -> dict[str, Any]:
+    """What a cell was measured with: a cell whose key differs is measured again (the
+    codec's weights hash too: ``sparc`` is an alias that can move along its ladder)."""
+    return {"codec": spec, "codec_weights_hash": codec_hash,
+            "policy_weights_hash": policy_hash, "seed": args.seed,
             "episodes": args.episodes, "execute": args.execute, "delay": args.delay,
             "committed": args.committed, "guidance": args.guidance,
             "max_steps": args.max_steps}
@@ -89,15 +93,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="one JSON per cell here, plus sweep.json/.csv/.png")
     parser.add_argument("--gather-only", action="store_true",
                         help="measure nothing: gather the cells already in --out into "
-                             "sweep.json/.csv/.png (cells not measured yet are left out)")
+                             "sweep.json/.csv/.png, whatever they were measured with (cells "
+                             "not measured yet are left out)")
 
 
-def run_cell(args: argparse.Namespace, policy, spec: str, task: str) -> dict[str, Any]:
+def open_streams(spec: str, cameras: tuple[str, ...]):
+    """The setting's codec streams (None for ``none``) and its weights hash ("" if none)."""
     from sim_client.evaluate import CodecStreams
 
     name, options = parse_codec(spec)
-    streams = CodecStreams(name, options, policy.cameras) if name else None
-    return evaluate_task(task, policy, args, streams)
+    if not name:
+        return None, ""
+    streams = CodecStreams(name, options, cameras)
+    return streams, next(iter(streams.encoders.values())).weights_hash or ""
 
 
 def gather(out: pathlib.Path, specs: list[str], tasks: list[str]) -> list[dict[str, Any]]:
@@ -170,14 +178,14 @@ def run(args: argparse.Namespace) -> int:
     for spec in specs:
         for task in tasks:
             path = args.out / slug(spec) / f"{task}.json"
-            key = _cell_key(args, policy.weights_hash, spec)
+            if args.gather_only:
+                continue
+            streams, codec_hash = open_streams(spec, tuple(policy.cameras))
+            key = _cell_key(args, policy.weights_hash, spec, codec_hash)
             if path.exists() and json.loads(path.read_text()).get("key") == key:
                 log.info("cell %s / %s: done before, kept", spec, task)
                 continue
-            if args.gather_only:
-                log.info("cell %s / %s: not measured (--gather-only)", spec, task)
-                continue
-            result = run_cell(args, policy, spec, task)
+            result = evaluate_task(task, policy, args, streams)
             measured += result["episodes"]
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(".tmp")

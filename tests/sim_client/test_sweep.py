@@ -43,3 +43,21 @@ def test_finished_cells_are_gathered_and_plotted(tmp_path):
                                                              ("h264:crf=46", 17)]
     plot(rows, tmp_path / "sweep.png")
     assert (tmp_path / "sweep.png").stat().st_size > 1000
+
+
+def test_a_cell_knows_the_weights_it_was_measured_with():
+    """`sparc` is an alias along its ladder: the cell key carries the codec's weights hash,
+    so moving the alias re-measures its cells instead of keeping stale ones."""
+    import argparse
+
+    from codec.zoo import alias_of, load
+    from sim_client.sweep import _cell_key, open_streams
+
+    cams = ("agentview",)
+    assert open_streams("none", cams) == (None, "")
+    assert open_streams("jpeg:quality=5", cams)[1] == ""
+    _, sparc_hash = open_streams("sparc", cams)
+    assert sparc_hash == load(alias_of("sparc")).weights_hash
+    args = argparse.Namespace(seed=42, episodes=30, execute=8, delay=0, committed="auto",
+                              guidance="none", max_steps=0)
+    assert _cell_key(args, "p", "sparc", sparc_hash) != _cell_key(args, "p", "sparc", "other")
