@@ -19,6 +19,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+from loopback import local, wait_for
 
 from codec.baselines.synthetic import synthetic_frame
 from codec.registry import make_decoder, make_encoder
@@ -31,20 +32,6 @@ from sparc_stream.session import MessagePublisher, ZenohConfig
 from sparc_stream.telemetry import Metrics
 
 ROBOT, CAM, SIZE = "robot0", "agentview", 32
-
-
-def local(**kw) -> ZenohConfig:
-    return ZenohConfig(mode="peer", multicast_scouting=False, gossip_scouting=False,
-                       scouting_delay_ms=0, **kw)
-
-
-def wait_for(cond, timeout: float = 10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return bool(cond())
 
 
 class Inbox:

@@ -3,10 +3,12 @@ frames age out, and a frozen or dead camera is reported and restarted."""
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 
 import cv2
+import loopback
 import numpy as np
 import pytest
 
@@ -17,13 +19,8 @@ from sparc_stream.telemetry import Metrics
 H, W = 32, 48
 
 
-def wait_for(cond, timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return bool(cond())
+# Sources answer within a few frames: a shorter default wait than the daemons'.
+wait_for = functools.partial(loopback.wait_for, timeout=5.0)
 
 
 @pytest.fixture

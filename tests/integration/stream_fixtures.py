@@ -15,13 +15,13 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import torch
+from loopback import local, wait_for  # noqa: F401  (re-exported)
 
 from codec.baselines.synthetic import synthetic_frame
 from server.policy.flow import FlowPolicy, FlowPolicyConfig
 from server.policy.tokenizer import build_vocab
 from sparc_stream import keys, session, wire
 from sparc_stream.daemon_config import EdgeConfig, ServerConfig
-from sparc_stream.session import ZenohConfig
 from sparc_stream.telemetry import Metrics
 from sparc_stream.types import STATE_DIM
 
@@ -29,20 +29,6 @@ ROBOT = "robot0"
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 SIZE = 64
 INSTRUCTION = "lift the red cube"
-
-
-def local(listen: tuple[str, ...] = (), connect: tuple[str, ...] = ()) -> ZenohConfig:
-    return ZenohConfig(mode="peer", listen=listen, connect=connect, multicast_scouting=False,
-                       gossip_scouting=False, scouting_delay_ms=0)
-
-
-def wait_for(cond: Callable[[], bool], timeout: float = 10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return bool(cond())
 
 
 def edge_heard_server(robot: Robot, times: int = 1) -> bool:

@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+from loopback import local, wait_for  # noqa: F401  (re-exported)
 from policy_fixtures import tiny_config
 
 from codec.baselines.synthetic import synthetic_frame
@@ -20,25 +21,11 @@ from server.policy.flow import FlowPolicy
 from sparc_stream import keys, session, wire
 from sparc_stream.daemon_config import ServerConfig
 from sparc_stream.runtime import Supervisor
-from sparc_stream.session import MessagePublisher, ZenohConfig
+from sparc_stream.session import MessagePublisher
 from sparc_stream.telemetry import Metrics
 
 ROBOT, SIZE = "robot0", 32
 CAMS = ("agentview", "robot0_eye_in_hand")
-
-
-def local(**kw) -> ZenohConfig:
-    return ZenohConfig(mode="peer", multicast_scouting=False, gossip_scouting=False,
-                       scouting_delay_ms=0, **kw)
-
-
-def wait_for(cond, timeout: float = 10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return bool(cond())
 
 
 def small_policy() -> FlowPolicy:

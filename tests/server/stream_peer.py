@@ -13,17 +13,13 @@ import threading
 import time
 
 import numpy as np
+from loopback import local
 
 from server.daemon import main
 from sparc_stream import keys, session, wire
 from sparc_stream.daemon_config import ServerConfig
-from sparc_stream.session import MessagePublisher, ZenohConfig
+from sparc_stream.session import MessagePublisher
 from sparc_stream.telemetry import Metrics
-
-
-def local(**kw) -> ZenohConfig:
-    return ZenohConfig(mode="peer", multicast_scouting=False, gossip_scouting=False,
-                       scouting_delay_ms=0, **kw)
 
 
 def server_config(**kw) -> ServerConfig:
