@@ -51,27 +51,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plot", type=pathlib.Path, default=None)
 
 
-def entry_bits(model, image: np.ndarray, memory, state: np.ndarray, camera: int):
-    """Bits of every latent entry as coded (table scales, masked entries cost 0), the
-    coding state, and the model's own reconstruction from them: the state the stream
-    derives, so the map shows what is really sent and the image what must be decoded."""
-    import torch
-
-    from codec.sparc import masked_y_hat
-
-    x = torch.from_numpy(image).permute(2, 0, 1).unsqueeze(0).float() / 255.0
-    y, z = model.analyze(x)
-    eb, gc = model.backbone.entropy_bottleneck, model.backbone.gaussian_conditional
-    cs = model.coding_state(eb.dequantize(eb.symbols(z)), memory, state, camera, None)
-    stds = torch.from_numpy(gc._stds(cs.indexes)).to(y.dtype).unsqueeze(0)
-    symbols = gc.symbols(y, cs.means)
-    with torch.no_grad():
-        y_hat = torch.from_numpy(symbols.astype(np.float32)) + cs.means
-        bits = -torch.log2(gc.likelihood(y_hat, stds, cs.means))[0].numpy()
-    own = model.synthesize(masked_y_hat(symbols, cs.means, cs.mask))
-    return bits * cs.mask, cs, own
-
-
 def _demos(files: list[str], max_demos: int):
     from sparc_stream.dataset import iter_demos
     from sparc_stream.types import CAMERAS
@@ -91,7 +70,7 @@ def _policy_figures(policy, raw: list[np.ndarray], decoded: list[np.ndarray], de
 
     from sparc_stream.dataset import chunk_steps
 
-    steps, valid = chunk_steps(np.array([t]), np.array([len(demo.actions)] * len(demo.actions)),
+    steps, valid = chunk_steps(np.array([t]), np.full(len(demo.actions), len(demo.actions)),
                                policy.chunk_size)
     state = torch.from_numpy(np.asarray(demo.state[t], np.float32))[None]
     ids = policy.tokenize([demo.instruction])
@@ -109,6 +88,7 @@ def _policy_figures(policy, raw: list[np.ndarray], decoded: list[np.ndarray], de
 
 
 def evaluate_model(name: str, policy, files: list[str], args) -> dict[str, Any]:
+    from codec.allocation import coded_bits
     from codec.streams import open_decoders, open_encoders
     from codec.zoo import load
 
@@ -131,16 +111,20 @@ def evaluate_model(name: str, policy, files: list[str], args) -> dict[str, Any]:
                 image = demo.images[c][t]
                 frame = encoders[c].encode(image, state)
                 out = decoders[c].decode(frame, state)
-                bits, cs, own = entry_bits(model, image, memory[c], state, k)
+                # Where the bits went: the decoder's own coding state and symbols.
+                bits, mask = coded_bits(decoders[c]), decoders[c].last_state.mask
+                # The encoder side's reconstruction, with the memory the stream carries:
+                # what the decoder must have produced, bit for bit.
+                own, cs = model.reconstruct(image, memory[c], state, k)
                 mismatches += int(not np.array_equal(out, own))
                 memory[c] = cs.u.unsqueeze(1)
                 h, w = image.shape[:2]
                 per_cam[c]["bpp"].append(8.0 * frame.latent_bytes / (h * w))
                 mse = float(np.mean((out.astype(np.float64) - image) ** 2))
                 per_cam[c]["psnr"].append(10 * np.log10(255.0**2 / max(mse, 1e-10)))
-                per_cam[c]["mask_ratio"].append(1.0 - float(cs.mask.mean()))
+                per_cam[c]["mask_ratio"].append(1.0 - float(mask.mean()))
                 if t > 0 and len(maps[c]) < args.maps_per_camera:
-                    maps[c].append((image, out, bits.sum(0), cs.mask.mean(0)))
+                    maps[c].append((image, out, bits.sum(0), mask.mean(0)))
                 raw.append(image)
                 decoded.append(out)
             figures.append(_policy_figures(policy, raw, decoded, demo, t, seed=1000 * e + t))
