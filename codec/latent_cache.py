@@ -189,9 +189,11 @@ def cached(model: SPARC, backbone_hash: str, paths: list[str], stride: int,
     path = pathlib.Path(directory) / f"latents-{key}.safetensors"
     if path.exists():
         log.info("latent cache %s", path)
-        return load(path)
-    cache = build(model, paths, stride)
-    cache.meta["backbone_hash"] = backbone_hash
-    save(cache, path)
-    log.info("wrote latent cache %s (%d rows)", path, len(cache))
+        cache = load(path)
+    else:
+        cache = build(model, paths, stride)
+        cache.meta["backbone_hash"] = backbone_hash
+        save(cache, path)
+        log.info("wrote latent cache %s (%d rows)", path, len(cache))
+    cache.meta["data_key"] = key  # what a manifest records as the data it was trained on
     return cache

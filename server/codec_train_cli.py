@@ -106,8 +106,7 @@ def run_sparc(cfg, stage: str) -> dict:
     result = {"stage": stage, "steps": trainer.step, "wall_s": round(trainer.wall_s, 1),
               "held_out_before": trainer.history[0]["val"], "held_out": final["val"]}
     if cfg.ship:
-        key = latent_cache.source_key(files, cfg.stride, base.weights_hash)
-        result["weights_hash"] = trainer.ship(pathlib.Path(cfg.ship), key)
+        result["weights_hash"] = trainer.ship(pathlib.Path(cfg.ship), train.meta["data_key"])
         result["shipped"] = cfg.ship
     return result
 

@@ -31,14 +31,16 @@ import yaml
 from tqdm import tqdm
 
 from server import DEFAULT_POLICY  # torch-free: the path only
+from sparc_stream.config import ConfigError
 from sparc_stream.types import Observation
 
 log = logging.getLogger(__name__)
 
 
 
-class EvalError(ValueError):
-    """An evaluation option is wrong (unknown task, bad codec option...)."""
+class EvalError(ConfigError):
+    """An evaluation option is wrong (unknown task, bad codec option...): the CLI prints
+    it as one error line and exits 2, like any other bad option."""
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -286,12 +288,15 @@ def format_table(results: dict[str, dict[str, Any]], with_bpp: bool) -> str:
     return "\n".join(lines)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
+def add_protocol_arguments(parser: argparse.ArgumentParser, episodes: int = 50,
+                           workers: int = 1) -> None:
+    """The closed-loop protocol's options, shared by `sparc eval` and `sparc bench sweep`:
+    policy, tasks, seeds, chunk execution, replayed delay and its handling, processes."""
     parser.add_argument("--policy", default=str(DEFAULT_POLICY),
                         help="policy checkpoint (.safetensors with its .json) or run directory")
     parser.add_argument("--task", default="all",
                         help="lift, stack, pickplacecan, a comma list, or all")
-    parser.add_argument("--episodes", type=int, default=50, help="episodes per task")
+    parser.add_argument("--episodes", type=int, default=episodes, help="episodes per task")
     parser.add_argument("--seed", type=int, default=42, help="episode i uses seed SEED + i")
     parser.add_argument("--execute", type=int, default=8,
                         help="actions executed from each chunk before re-planning")
@@ -306,13 +311,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--guidance", choices=("none", "rtc"), default="none",
                         help="with --delay: rtc steers a policy trained without delays towards "
                              "its committed actions and previous chunk (inference-time RTC)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads for inference")
+    parser.add_argument("--workers", type=int, default=workers,
+                        help="episodes in parallel over this many processes (each with "
+                             "--threads torch threads, its own policy and sims)")
+
+
+def check_protocol(args: argparse.Namespace, policy) -> None:
+    """Refuse a protocol the policy cannot run, and set ``args.pass_committed``: whether
+    the replayed committed actions go to the policy."""
+    if args.episodes < 1 or args.execute < 1:
+        raise EvalError("--episodes and --execute must be positive")
+    if args.execute > policy.chunk_size:
+        raise EvalError(f"--execute {args.execute} exceeds the chunk size {policy.chunk_size}")
+    if not 0 <= args.delay <= args.execute or args.execute + args.delay > policy.chunk_size:
+        raise EvalError(f"--delay {args.delay} must be in [0, --execute {args.execute}] and "
+                        f"leave execute + delay <= the chunk size {policy.chunk_size}")
+    max_delay = getattr(policy, "max_delay", 0)
+    if args.guidance == "rtc":
+        max_delay = policy.chunk_size - args.execute  # guidance takes any prefix
+    if args.committed == "pass" and args.delay > max_delay:
+        raise EvalError(f"--committed pass: the policy conditions on at most {max_delay} "
+                        f"committed actions, --delay is {args.delay}")
+    args.pass_committed = args.delay > 0 and (
+        args.committed == "pass" or (args.committed == "auto" and args.delay <= max_delay))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_protocol_arguments(parser)
     parser.add_argument("--codec", default=None, help="pass every frame through this codec")
     parser.add_argument("--codec-option", action="append", default=[], metavar="KEY=VALUE",
                         help="codec constructor option, repeatable (e.g. quality=50)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads for inference")
-    parser.add_argument("--workers", type=int, default=1,
-                        help="episodes in parallel over this many processes (each with "
-                             "--threads torch threads, its own policy and sims)")
     parser.add_argument("--json", type=pathlib.Path, default=None, help="write results here")
 
 
@@ -330,25 +359,11 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     import torch
 
 
-    if args.episodes < 1 or args.execute < 1:
-        raise EvalError("--episodes and --execute must be positive")
     tasks = _tasks(args.task)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     policy = load_eval_policy(args.policy, args.guidance)
-    if args.execute > policy.chunk_size:
-        raise EvalError(f"--execute {args.execute} exceeds the chunk size {policy.chunk_size}")
-    if not 0 <= args.delay <= args.execute or args.execute + args.delay > policy.chunk_size:
-        raise EvalError(f"--delay {args.delay} must be in [0, --execute {args.execute}] and "
-                        f"leave execute + delay <= the chunk size {policy.chunk_size}")
-    max_delay = getattr(policy, "max_delay", 0)
-    if args.guidance == "rtc":
-        max_delay = policy.chunk_size - args.execute  # guidance takes any prefix
-    if args.committed == "pass" and args.delay > max_delay:
-        raise EvalError(f"--committed pass: the policy conditions on at most {max_delay} "
-                        f"committed actions, --delay is {args.delay}")
-    args.pass_committed = args.delay > 0 and (
-        args.committed == "pass" or (args.committed == "auto" and args.delay <= max_delay))
+    check_protocol(args, policy)
     options = parse_codec_options(args.codec_option)
     streams = CodecStreams(args.codec, options, policy.cameras) if args.codec else None
     t0 = time.perf_counter()

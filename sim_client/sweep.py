@@ -26,10 +26,11 @@ import sys
 import time
 from typing import Any
 
-from server import DEFAULT_POLICY
 from sim_client.evaluate import (
     EvalError,
     _tasks,
+    add_protocol_arguments,
+    check_protocol,
     evaluate_task,
     load_eval_policy,
     parse_codec_options,
@@ -73,22 +74,10 @@ def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str,
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_protocol_arguments(parser, episodes=30, workers=2)
     parser.add_argument("--codec", action="append", default=[], metavar="NAME[:K=V,...]",
                         help="a codec setting, repeatable (none = frames untouched; "
                              "learned models by weights=PATH)")
-    parser.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy checkpoint")
-    parser.add_argument("--task", default="all", help="lift, stack, pickplacecan, a list, all")
-    parser.add_argument("--episodes", type=int, default=30, help="seeds per cell")
-    parser.add_argument("--seed", type=int, default=42, help="first held-out seed")
-    parser.add_argument("--execute", type=int, default=8, help="actions run per chunk")
-    parser.add_argument("--delay", type=int, default=0, help="replayed chunk delay (steps)")
-    parser.add_argument("--committed", choices=("auto", "pass", "drop"), default="auto",
-                        help="with --delay: give the policy its committed actions")
-    parser.add_argument("--guidance", choices=("none", "rtc"), default="none",
-                        help="with --delay: inference-time RTC guidance")
-    parser.add_argument("--max-steps", type=int, default=0, help="0: the task's horizon")
-    parser.add_argument("--workers", type=int, default=2, help="parallel episode processes")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("results/sweep"),
                         help="one JSON per cell here, plus sweep.json/.csv/.png")
     parser.add_argument("--gather-only", action="store_true",
@@ -169,10 +158,7 @@ def run(args: argparse.Namespace) -> int:
         parse_codec(spec)
     torch.set_num_threads(max(1, args.threads))
     policy = load_eval_policy(args.policy, args.guidance)
-    max_delay = (policy.chunk_size - args.execute if args.guidance == "rtc"
-                 else getattr(policy, "max_delay", 0))
-    args.pass_committed = args.delay > 0 and (
-        args.committed == "pass" or (args.committed == "auto" and args.delay <= max_delay))
+    check_protocol(args, policy)
     args.out.mkdir(parents=True, exist_ok=True)
     t0, measured = time.perf_counter(), 0
     for spec in specs:

@@ -61,3 +61,12 @@ def test_a_cell_knows_the_weights_it_was_measured_with():
     args = argparse.Namespace(seed=42, episodes=30, execute=8, delay=0, committed="auto",
                               guidance="none", max_steps=0)
     assert _cell_key(args, "p", "sparc", sparc_hash) != _cell_key(args, "p", "sparc", "other")
+
+
+def test_a_protocol_the_policy_cannot_run_is_an_error_line(tmp_path, capsys):
+    from sparc_stream.cli import main
+
+    assert main(["bench", "sweep", "--codec", "none", "--task", "lift", "--delay", "12",
+                 "--out", str(tmp_path)]) == 2
+    assert "--delay 12 must be in [0, --execute 8]" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())  # nothing measured, nothing written
