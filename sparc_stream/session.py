@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import pathlib
+import random
 import re
 import socket
 from collections.abc import Callable
@@ -109,12 +110,36 @@ def config_from_args(args) -> ZenohConfig:
     return dataclass_from_args(ZenohConfig, args)
 
 
+def _ephemeral_ports() -> tuple[int, int]:
+    """The range the kernel draws outgoing connections' source ports from."""
+    try:
+        lo, hi = pathlib.Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
+        return int(lo), int(hi)
+    except (OSError, ValueError):
+        return 32768, 60999  # Linux's default
+
+
 def loopback(port: int | None = None) -> str:
-    """A tcp endpoint on 127.0.0.1; without ``port``, one the OS reports free now."""
+    """A tcp endpoint on 127.0.0.1; without ``port``, one that is free now and lies below
+    the ephemeral range. A port the OS hands out as free (bind to 0) comes from that
+    range, so before the listener binds it an outgoing connection of another session can
+    take it as its source port ("address already in use", seen with many sessions)."""
     if port is None:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
+        lo = _ephemeral_ports()[0]
+        rng = random.Random()
+        for _ in range(200):
+            candidate = rng.randrange(10000, max(10001, lo))
+            with socket.socket() as s:
+                try:
+                    s.bind(("127.0.0.1", candidate))
+                except OSError:
+                    continue
+            port = candidate
+            break
+        else:  # every draw taken: fall back to what the OS picks
+            with socket.socket() as s:
+                s.bind(("127.0.0.1", 0))
+                port = s.getsockname()[1]
     return f"tcp/127.0.0.1:{port}"
 
 

@@ -304,3 +304,13 @@ def test_history_reports_tokens_declared_before_the_watch(peers):
         events: list = []
         with session.watch_alive(b, keys.all_liveliness(ROBOT), lambda k, up: events.append(up)):
             assert wait_for(lambda: events == [True])
+
+
+def test_loopback_ports_lie_below_the_ephemeral_range():
+    """A listener on a port from the ephemeral range can lose it to another session's
+    outgoing connection before it binds (seen in CI as "address already in use")."""
+    lo = session._ephemeral_ports()[0]
+    for _ in range(20):
+        port = int(session.loopback().rsplit(":", 1)[1])
+        assert 10000 <= port < lo
+    assert session.loopback(7447) == "tcp/127.0.0.1:7447"
