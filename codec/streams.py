@@ -14,14 +14,22 @@ them here, so both ends build them the same way:
   memory lives in each stream, the weights never change;
 * a learned codec's camera embedding is picked by :func:`camera_arg`, which both
   ends compute the same way.
+
+A codec setting on a command line (`sparc bench sweep --codec`, `sparc eval-codec
+--codec`) is a spec, ``NAME[:K=V,...]``, read by :func:`parse_spec`; :func:`family`
+names the rate ladder a setting is a point of.
 """
 
 from __future__ import annotations
 
 import inspect
 import logging
+import pathlib
+import re
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
+
+import yaml
 
 from codec.api import CodecError, StreamDecoder, StreamEncoder
 from codec.registry import _classes
@@ -36,6 +44,38 @@ _FILLED = frozenset({"model", "camera"})
 
 class CodecOptionError(CodecError, ConfigError):
     """A codec option or weights file that the codec does not take."""
+
+
+def parse_options(items: Iterable[str]) -> dict[str, Any]:
+    """``["quality=50", "preset=ultrafast"]`` -> ``{"quality": 50, "preset": "ultrafast"}``:
+    values are YAML scalars, ``-`` in a key reads as ``_``."""
+    options: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise CodecOptionError(f"option {item!r} is not key=value")
+        options[key.replace("-", "_")] = yaml.safe_load(value)
+    return options
+
+
+def parse_spec(spec: str) -> tuple[str | None, dict[str, Any]]:
+    """``"h264:crf=46,gop=8"`` -> ``("h264", {"crf": 46, "gop": 8})``; ``"none"``: no codec
+    (frames untouched). A learned codec's model is ``weights=ZOO_NAME_OR_PATH``."""
+    name, _, rest = spec.partition(":")
+    if not name:
+        raise CodecOptionError("no codec name before ':'")
+    options = parse_options(kv for kv in rest.split(",") if kv)
+    return (None if name == "none" else name), options
+
+
+def family(name: str | None, options: Mapping[str, Any]) -> str:
+    """The rate ladder a setting is a point of: a learned codec's zoo model less its rung
+    (``sparc-q3`` -> ``sparc``, ``sparc-temporal-q2`` -> ``sparc-temporal``), else the
+    codec's name (``jpeg``; ``none`` for no codec)."""
+    weights = str(options.get("weights", ""))
+    if weights:
+        return re.sub(r"-q\d+$", "", pathlib.Path(weights).stem)
+    return name or "none"
 
 
 def camera_arg(camera: str, cameras: tuple[str, ...]) -> str | int:

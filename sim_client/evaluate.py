@@ -27,7 +27,6 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-import yaml
 from tqdm import tqdm
 
 from server import DEFAULT_POLICY  # torch-free: the path only
@@ -58,13 +57,12 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
 
 def parse_codec_options(items: list[str]) -> dict[str, Any]:
     """``["quality=50", "crf=38"]`` -> ``{"quality": 50, "crf": 38}`` (YAML scalars)."""
-    options: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise EvalError(f"--codec-option expects key=value, got {item!r}")
-        options[key.replace("-", "_")] = yaml.safe_load(value)
-    return options
+    from codec.streams import CodecOptionError, parse_options
+
+    try:
+        return parse_options(items)
+    except CodecOptionError as e:
+        raise EvalError(f"--codec-option: {e}") from e
 
 
 class CodecStreams:
@@ -99,14 +97,19 @@ class CodecStreams:
         for dec in self.decoders.values():
             dec.reset()
 
+    def code(self, camera: str, image: np.ndarray, state: np.ndarray | None) -> tuple[
+            np.ndarray, float]:
+        """One camera's frame through its stream, counted: the decoded image and its bpp."""
+        frame = self.encoders[camera].encode(image, state)
+        decoded = self.decoders[camera].decode(frame, state)
+        h, w = image.shape[:2]
+        self.bits.append(8.0 * frame.latent_bytes / (h * w))
+        self.payload_bytes.append(len(frame.payload))
+        return decoded, self.bits[-1]
+
     def roundtrip(self, observation: Observation) -> Observation:
-        images = {}
-        for cam, image in observation.images.items():
-            frame = self.encoders[cam].encode(image, observation.state)
-            images[cam] = self.decoders[cam].decode(frame, observation.state)
-            h, w = image.shape[:2]
-            self.bits.append(8.0 * frame.latent_bytes / (h * w))
-            self.payload_bytes.append(len(frame.payload))
+        images = {cam: self.code(cam, image, observation.state)[0]
+                  for cam, image in observation.images.items()}
         return Observation(images=images, state=observation.state,
                            instruction=observation.instruction, seq=observation.seq,
                            task=observation.task)

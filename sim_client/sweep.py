@@ -26,6 +26,8 @@ import sys
 import time
 from typing import Any
 
+from codec.streams import CodecOptionError, parse_spec
+from codec.streams import family as codec_family
 from sim_client.evaluate import (
     EvalError,
     _tasks,
@@ -33,7 +35,6 @@ from sim_client.evaluate import (
     check_protocol,
     evaluate_task,
     load_eval_policy,
-    parse_codec_options,
 )
 
 log = logging.getLogger(__name__)
@@ -41,21 +42,15 @@ log = logging.getLogger(__name__)
 
 def parse_codec(spec: str) -> tuple[str | None, dict[str, Any]]:
     """``"h264:crf=46,gop=8"`` -> ("h264", {"crf": 46, "gop": 8}); ``"none"``: no codec."""
-    name, _, rest = spec.partition(":")
-    if not name:
-        raise EvalError(f"--codec {spec!r}: no codec name")
-    options = parse_codec_options([kv for kv in rest.split(",") if kv]) if rest else {}
-    return (None if name == "none" else name), options
+    try:
+        return parse_spec(spec)
+    except CodecOptionError as e:
+        raise EvalError(f"--codec {spec!r}: {e}") from e
 
 
 def family(spec: str) -> str:
     """The line a setting belongs to in the plot: the codec, or the zoo model's ladder."""
-    name, options = parse_codec(spec)
-    model = str(options.get("weights", ""))
-    if model:
-        stem = pathlib.Path(model).stem
-        return re.sub(r"-q\d+$", "", stem)
-    return name or "none"
+    return codec_family(*parse_codec(spec))
 
 
 def slug(spec: str) -> str:

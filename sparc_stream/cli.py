@@ -29,8 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("sim_client.evaluate", "closed-loop policy success per task (lockstep)"),
     "eval-table": ("sim_client.eval_table", "one markdown table of `sparc eval --json` reports "
                    "(task x delay x method)"),
-    "eval-codec": ("server.codec_eval", "learned codecs offline on held-out frames: bytes, "
-                   "PSNR, masks, action distortion, bit maps"),
+    "eval-codec": ("server.codec_eval", "classical and learned codecs offline on held-out "
+                   "frames: bytes, PSNR, action distortion per task; masks, bit maps"),
     "export policy": ("server.policy.export", "ship a trained policy and its eval to the zoo"),
     "edge": ("edge.daemon", "edge daemon: encode camera frames and publish them on Zenoh"),
     "server": ("server.daemon", "server daemon: decode frames, run the policy, publish actions"),

@@ -10,8 +10,10 @@ from codec.baselines.synthetic import synthetic_frame
 from codec.streams import (
     CodecOptionError,
     camera_arg,
+    family,
     open_decoders,
     open_encoders,
+    parse_spec,
     split_options,
 )
 from sparc_stream.config import ConfigError
@@ -29,6 +31,20 @@ def test_each_side_refuses_the_options_its_constructor_lacks():
         open_encoders("jpeg", CAMS, weights="w.safetensors")
     with pytest.raises(UnknownCodec, match="webm"):
         open_encoders("webm", CAMS)
+
+
+def test_a_spec_is_a_codec_name_and_yaml_options_of_one_ladder():
+    assert parse_spec("h265:crf=40,preset=ultrafast") == ("h265", {"crf": 40,
+                                                                   "preset": "ultrafast"})
+    assert parse_spec("jpeg") == ("jpeg", {}) and parse_spec("none") == (None, {})
+    with pytest.raises(CodecOptionError, match="no codec name"):
+        parse_spec(":crf=3")
+    with pytest.raises(CodecOptionError, match="'quality' is not key=value"):
+        parse_spec("webp:quality")
+    assert family(*parse_spec("sparc:weights=codec/zoo/sparc-temporal-q2.safetensors")) == \
+        "sparc-temporal"
+    assert family("hyperprior", {"weights": "hyperprior"}) == "hyperprior"
+    assert family("h264", {"crf": 46}) == "h264" and family(None, {}) == "none"
 
 
 def test_split_gives_each_side_its_own_options_and_refuses_the_rest():
