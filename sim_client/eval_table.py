@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+from typing import Any
 
 
 def method(report: dict) -> str:
@@ -25,29 +26,52 @@ def method(report: dict) -> str:
     return "trained" if report.get("committed_passed") else "naive"
 
 
+def column(report: dict) -> tuple[int, str, str, int]:
+    """A report's column: (delay, method, policy weights hash, actions executed per chunk)."""
+    return (int(report.get("delay", 0)), method(report), report["weights_hash"][:8],
+            int(report.get("execute", 8)))
+
+
+def heading(col: tuple[int, str, str, int]) -> str:
+    d, m, h, e = col
+    return f"d={d} {m} ({h})" + (f" execute {e}" if e != 8 else "")
+
+
+def grid(reports: list[tuple[Any, dict]]) -> tuple[list[tuple[int, str, str, int]], list[str],
+                                                   dict[tuple[str, Any], Any]]:
+    """The table's shape from ``(key, report)`` pairs: the columns (sorted), the tasks (in
+    order of first appearance), and which key fills each ``(task, column)`` cell and each
+    ``("file", column)`` cell (the last report of that column)."""
+    columns, where, tasks = [], {}, []
+    for key, report in reports:
+        col = column(report)
+        if col not in columns:
+            columns.append(col)
+        for task in report["tasks"]:
+            if task not in tasks:
+                tasks.append(task)
+            where[(task, col)] = key
+            where[("file", col)] = key
+    return sorted(columns), tasks, where
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("reports", nargs="+", type=pathlib.Path, help="`sparc eval --json` files")
     parser.add_argument("--out", type=pathlib.Path, default=None, help="also write it here")
 
 
 def table(paths: list[pathlib.Path]) -> str:
-    columns, cells, tasks = [], {}, []
-    for path in paths:
-        report = json.loads(path.read_text())
-        col = (int(report.get("delay", 0)), method(report), report["weights_hash"][:8],
-               int(report.get("execute", 8)))
-        if col not in columns:
-            columns.append(col)
-        for task, r in report["tasks"].items():
-            if task not in tasks:
-                tasks.append(task)
-            lo, hi = r["wilson95"]
-            cells[(task, col)] = (f"{r['successes']}/{r['episodes']} "
-                                  f"[{100 * lo:.0f}–{100 * hi:.0f}]")
-            cells[("file", col)] = path.name
-    columns.sort()
-    head = ["task", *(f"d={d} {m} ({h})" + (f" execute {e}" if e != 8 else "")
-                      for d, m, h, e in columns)]
+    reports = {path: json.loads(path.read_text()) for path in paths}
+    columns, tasks, where = grid(list(reports.items()))
+    cells = {}
+    for (task, col), path in where.items():
+        if task == "file":
+            cells[(task, col)] = path.name
+            continue
+        r = reports[path]["tasks"][task]
+        lo, hi = r["wilson95"]
+        cells[(task, col)] = f"{r['successes']}/{r['episodes']} [{100 * lo:.0f}–{100 * hi:.0f}]"
+    head = ["task", *(heading(c) for c in columns)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for task in [*tasks, "file"]:
         lines.append("| " + " | ".join([task, *(cells.get((task, c), "–") for c in columns)])

@@ -31,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                    "(task x delay x method)"),
     "eval-codec": ("server.codec_eval", "classical and learned codecs offline on held-out "
                    "frames: bytes, PSNR, action distortion per task; masks, bit maps"),
+    "report": ("sim_client.report", "docs/RESULTS.md and its plots from the committed "
+               "results/*.json alone"),
     "export policy": ("server.policy.export", "ship a trained policy and its eval to the zoo"),
     "edge": ("edge.daemon", "edge daemon: encode camera frames and publish them on Zenoh"),
     "server": ("server.daemon", "server daemon: decode frames, run the policy, publish actions"),
