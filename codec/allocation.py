@@ -3,7 +3,8 @@
 After decoding a frame, a learned stream decoder holds the frame's coding state
 (``last_state``: the scale index and the mask of every entry of y) and its decoded
 symbols (``last_symbols``, round(y - mu)). The entropy coder charges each kept
-symbol -log2 of its likelihood under the quantized Gaussian of its scale (ANS
+symbol -log2 of its likelihood under the quantized Gaussian of its scale and, with
+a temporal prior, its offset (ANS
 comes within a fraction of a percent of it), so those bits, summed over the
 latent channels, are where the y bytes of the frame went; z is not included.
 Classical codecs hold no such state: :func:`bits_and_mask` returns None.
@@ -24,7 +25,9 @@ def coded_bits(decoder) -> np.ndarray | None:
     stds = torch.from_numpy(gc.scale_table.numpy()[np.asarray(state.indexes, np.int64)])
     s = torch.from_numpy(np.asarray(symbols, np.float64))
     with torch.no_grad():
-        bits = -torch.log2(gc.likelihood(s, stds, torch.zeros_like(s))).numpy()
+        means = (torch.zeros_like(s) if state.offsets is None
+                 else torch.from_numpy(np.asarray(state.offsets, np.float64)))
+        bits = -torch.log2(gc.likelihood(s, stds, means)).numpy()
     return bits * np.asarray(state.mask, bool)
 
 

@@ -265,22 +265,31 @@ class GaussianConditional(nn.Module):
     def _stds(self, indexes: np.ndarray) -> np.ndarray:
         return self.scale_table.numpy()[indexes.astype(np.int64)]
 
-    def compress(self, symbols: np.ndarray, indexes: np.ndarray) -> bytes:
-        """Code 1-D arrays of symbols with their scale indices (the unmasked entries only)."""
+    @staticmethod
+    def _means(means: np.ndarray | None, n: int) -> np.ndarray:
+        if means is None:
+            return np.zeros(n, dtype=np.float64)
+        return np.ascontiguousarray(means, dtype=np.float64).reshape(-1)
+
+    def compress(self, symbols: np.ndarray, indexes: np.ndarray,
+                 means: np.ndarray | None = None) -> bytes:
+        """Code 1-D arrays of symbols with their scale indices (the unmasked entries only),
+        around ``means`` (a temporal prior's offsets; 0 for the hyperprior)."""
         self._require()
         enc = constriction.stream.stack.AnsCoder()
         if symbols.size:
             model = constriction.stream.model.QuantizedGaussian(-self.tail, self.tail)
-            means = np.zeros(symbols.size, dtype=np.float64)
-            enc.encode_reverse(symbols.astype(np.int32), model, means, self._stds(indexes))
+            enc.encode_reverse(symbols.astype(np.int32), model,
+                               self._means(means, symbols.size), self._stds(indexes))
         return words_to_bytes(enc.get_compressed())
 
-    def decompress(self, data: bytes, indexes: np.ndarray) -> np.ndarray:
+    def decompress(self, data: bytes, indexes: np.ndarray,
+                   means: np.ndarray | None = None) -> np.ndarray:
         self._require()
         if indexes.size == 0:
             return np.zeros(0, dtype=np.int64)
         model = constriction.stream.model.QuantizedGaussian(-self.tail, self.tail)
-        means = np.zeros(indexes.size, dtype=np.float64)
+        means = self._means(means, indexes.size)
         try:
             dec = constriction.stream.stack.AnsCoder(bytes_to_words(data))
             s = dec.decode(model, means, self._stds(indexes))

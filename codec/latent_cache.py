@@ -77,9 +77,11 @@ class LatentCache:
         return w / w.sum()
 
 
-def source_key(paths: list[str], stride: int, backbone_hash: str) -> str:
-    """Identifies a cache: the backbone weights, the files (name, size, mtime), the stride."""
-    h = hashlib.sha256(f"{CACHE_FORMAT};{backbone_hash};{stride}".encode())
+def source_key(paths: list[str], stride: int, backbone_hash: str,
+               kind: str = CACHE_FORMAT) -> str:
+    """Identifies a cache: its kind, the weights it was made with (``backbone_hash``),
+    the files (name, size, mtime) and the stride."""
+    h = hashlib.sha256(f"{kind};{backbone_hash};{stride}".encode())
     for p in sorted(paths):
         st = os.stat(p)
         h.update(f";{os.path.abspath(p)}:{st.st_size}:{int(st.st_mtime)}".encode())
@@ -148,6 +150,38 @@ def build(model: SPARC, paths: list[str], stride: int = 2, batch: int = 64) -> L
         instructions=instructions, tasks=tasks, image_size=int(h),
         meta={"format": CACHE_FORMAT, "files": list(paths), "stride": stride,
               "cameras": list(CAMERAS), "episodes": len(tasks), "steps": n})
+
+
+@torch.no_grad()
+def teacher_features(cache: LatentCache, features, key: str, directory: pathlib.Path,
+                     batch: int = 64) -> torch.Tensor:
+    """``features`` of the raw frames of every cached row, (R, K, ...) float16, on disk
+    under ``key`` (the caller's: policy weights + this cache's data key).
+
+    ``features`` maps (B, K, 3, H, W) in [0, 1] to (B, K, ...), e.g. what a frozen
+    policy sees of each camera; rows are read from the cache's own demo files.
+    """
+    from sparc_stream.dataset import iter_demos
+
+    path = pathlib.Path(directory) / f"teacher-{key}.safetensors"
+    if path.exists():
+        return load_file(str(path))["features"]
+    stride, parts = cache.meta["stride"], []
+    demos = (d for p in cache.meta["files"] for d in iter_demos(p, cameras=cache.cameras))
+    for demo in tqdm(demos, desc="cache raw-frame features", unit="demo"):
+        steps = np.arange(0, len(demo.actions), stride)
+        frames = np.stack([demo.images[c][steps] for c in cache.cameras], 1)  # (T, K, H, W, 3)
+        for i in range(0, len(steps), batch):
+            x = torch.from_numpy(np.ascontiguousarray(frames[i:i + batch]))
+            parts.append(features(x.permute(0, 1, 4, 2, 3).float() / 255.0).half())
+    out = torch.cat(parts)
+    if len(out) != len(cache):
+        raise ValueError(f"{len(out)} rows of features for a cache of {len(cache)} rows")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file({"features": out.contiguous()}, str(tmp))
+    os.replace(tmp, path)
+    return out
 
 
 _ARRAYS = ("row_step", "state", "actions", "episode", "episode_start", "episode_end")

@@ -7,6 +7,8 @@ Payload layout (little endian), followed by the z bitstream then the y bitstream
 
 Only the unmasked entries of y are coded; the decoder rebuilds the mask from the
 decoded z, its own memory of past hyper-decoder features and the robot state.
+Flags: bit 0 masking (SPARC), bit 1 coded with the temporal prior (a model with
+one codes every frame after a refresh from the previous frame's decoded z and y).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from codec.api import (
     check_image,
 )
 from codec.models import SIZE_MULTIPLE, hyper_shape
-from codec.sparc import CodingState, masked_y_hat
+from codec.sparc import CodingState, TemporalContext, masked_y_hat
 from codec.zoo import LoadedModel, load
 from sparc_stream.types import CAMERAS
 from sparc_stream.wire import Frame
@@ -36,6 +38,7 @@ from sparc_stream.wire import Frame
 PAYLOAD_VERSION = 1
 _HEADER = struct.Struct("<BBHHI")
 _THRESHOLD = 0xFFFF
+_MASKED, _TEMPORAL = 1, 2
 
 
 def _camera_index(camera: int | str, num_cameras: int) -> int:
@@ -91,6 +94,21 @@ class _Learned:
         self.camera = _camera_index(camera, self.model.cfg.num_cameras)
         self.ratio_code = _ratio_code(mask_ratio)
         self.memory = _Memory(self.model.cfg.history)
+        self.context: TemporalContext | None = None  # the previous frame, for the prior
+
+    def _context(self) -> TemporalContext | None:
+        return self.context if self.model.temporal is not None else None
+
+    def _keep(self, symbols: np.ndarray, cs: CodingState, z_symbols: np.ndarray) -> None:
+        """Remember this frame for the next one's temporal prior (symbols: all of y's)."""
+        if self.model.temporal is None:
+            return
+        mask = torch.from_numpy(cs.mask).to(cs.means.dtype).unsqueeze(0)
+        self.context = TemporalContext(masked_y_hat(symbols, cs.means, cs.mask), mask,
+                                       torch.from_numpy(z_symbols.astype(np.float32)))
+
+    def _offsets(self, cs: CodingState, keep: np.ndarray) -> np.ndarray | None:
+        return None if cs.offsets is None else cs.offsets.reshape(-1)[keep]
 
     @property
     def mask_ratio(self) -> float | None:
@@ -107,6 +125,7 @@ class SparcEncoder(_Learned, StreamEncoder):
         seq, refresh = self._next()
         if refresh:
             self.memory.clear()
+            self.context = None
         t = {}
         t0 = time.perf_counter()
         x = torch.from_numpy(image).permute(2, 0, 1).unsqueeze(0).float() / 255.0
@@ -116,21 +135,33 @@ class SparcEncoder(_Learned, StreamEncoder):
             z = self.model.backbone.h_a(y)
         t2 = time.perf_counter()
         eb = self.model.backbone.entropy_bottleneck
-        z_bytes, z_sym = eb.compress(z)
+        gc = self.model.backbone.gaussian_conditional
+        ctx = self._context()
+        if ctx is None:
+            z_bytes, z_sym = eb.compress(z)
+        else:
+            z_sym = eb.symbols(z)
+            z_means, z_indexes = self.model.z_coding(ctx)
+            z_bytes = gc.compress(z_sym.reshape(-1), z_indexes, z_means)
         z_hat = eb.dequantize(z_sym)
         t3 = time.perf_counter()
         cs = self.model.coding_state(z_hat, self.memory.tensor(), state, self.camera,
-                                     self.mask_ratio, timings=t)
+                                     self.mask_ratio, timings=t, context=ctx)
         t4 = time.perf_counter()
-        gc = self.model.backbone.gaussian_conditional
         keep = cs.mask.reshape(-1)
         # Only the unmasked entries are quantized and coded: the stage's cost follows them.
         y_kept = y.numpy().reshape(-1)[keep]
         mu_kept = cs.means.numpy().reshape(-1)[keep]
-        y_bytes = gc.compress(gc.symbols(y_kept, mu_kept), cs.indexes.reshape(-1)[keep])
+        kept_symbols = gc.symbols(y_kept, mu_kept)
+        y_bytes = gc.compress(kept_symbols, cs.indexes.reshape(-1)[keep], self._offsets(cs, keep))
         t5 = time.perf_counter()
         self.memory.push(cs.u)
-        flags = 1 if self.model.selector is not None else 0
+        if self.model.temporal is not None:
+            symbols = np.zeros(keep.size, dtype=np.int64)
+            symbols[keep] = kept_symbols
+            self._keep(symbols, cs, z_sym)
+        flags = (_MASKED if self.model.selector is not None else 0) | (
+            _TEMPORAL if ctx is not None else 0)
         header = _HEADER.pack(PAYLOAD_VERSION, flags, self.ratio_code, len(z_bytes),
                               zlib.crc32(z_bytes + y_bytes))
         t.update(main_enc_ms=(t1 - t0) * 1e3, hyper_enc_ms=(t2 - t1) * 1e3,
@@ -156,6 +187,7 @@ class SparcDecoder(_Learned, StreamDecoder):
     def reset(self) -> None:
         super().reset()
         self.memory.clear()
+        self.context = None
 
     def decode(self, frame: Frame, state: np.ndarray | None = None) -> np.ndarray:
         self.check_frame(frame)
@@ -165,31 +197,47 @@ class SparcDecoder(_Learned, StreamDecoder):
             raise CorruptPayload(f"frame {frame.seq}: payload checksum mismatch")
         if frame.height % SIZE_MULTIPLE or frame.width % SIZE_MULTIPLE:
             raise CorruptPayload(f"frame size {frame.height}x{frame.width} is not a multiple of 64")
+        if bool(flags & _TEMPORAL) != (self.model.temporal is not None and not frame.refresh):
+            raise CorruptPayload(f"frame {frame.seq}: temporal-prior flag does not match the "
+                                 f"model and the frame's refresh bit")
         t = {}
         t0 = time.perf_counter()
-        eb = self.model.backbone.entropy_bottleneck
-        z_shape = (1, *hyper_shape(frame.height, frame.width, self.model.cfg.backbone))
-        z_hat = eb.dequantize(eb.decompress(body[:z_len], z_shape))
-        t1 = time.perf_counter()
         if frame.refresh:
             self.memory.clear()
+            self.context = None
+        ctx = self._context()
+        if flags & _TEMPORAL and ctx is None:
+            raise StateMismatch(f"frame {frame.seq} needs the previous frame's context")
+        eb = self.model.backbone.entropy_bottleneck
+        gc = self.model.backbone.gaussian_conditional
+        z_shape = (1, *hyper_shape(frame.height, frame.width, self.model.cfg.backbone))
+        if ctx is None:
+            z_sym = eb.decompress(body[:z_len], z_shape)
+        else:
+            means, indexes = self.model.z_coding(ctx)
+            if means.size != int(np.prod(z_shape)):
+                raise CorruptPayload(f"frame {frame.seq}: size differs from the previous frame")
+            z_sym = gc.decompress(body[:z_len], indexes, means).reshape(z_shape)
+        z_hat = eb.dequantize(z_sym)
+        t1 = time.perf_counter()
         ratio = None if ratio_code == _THRESHOLD else ratio_code / 10000
         cs = self.model.coding_state(z_hat, self.memory.tensor(), state, self.camera, ratio,
-                                     timings=t)
+                                     timings=t, context=ctx)
         if cs.checksum != frame.state_checksum:
             self.reset()
             raise StateMismatch(
                 f"frame {frame.seq}: coding-state checksum {cs.checksum:#010x} != "
                 f"encoder's {frame.state_checksum:#010x} (memory, robot state or model differ)")
         t2 = time.perf_counter()
-        gc = self.model.backbone.gaussian_conditional
         keep = cs.mask.reshape(-1)
         symbols = np.zeros(keep.size, dtype=np.int64)
-        symbols[keep] = gc.decompress(body[z_len:], cs.indexes.reshape(-1)[keep])
+        symbols[keep] = gc.decompress(body[z_len:], cs.indexes.reshape(-1)[keep],
+                                      self._offsets(cs, keep))
         t3 = time.perf_counter()
         image = self.model.synthesize(masked_y_hat(symbols, cs.means, cs.mask))
         t4 = time.perf_counter()
         self.memory.push(cs.u)
+        self._keep(symbols, cs, z_sym)
         self._last_seq = frame.seq
         self.last_state = cs
         self.last_symbols = symbols.reshape(cs.mask.shape)  # what codec.allocation charges
@@ -204,7 +252,9 @@ class SparcDecoder(_Learned, StreamDecoder):
         version, flags, ratio_code, z_len, crc = _HEADER.unpack_from(payload)
         if version != PAYLOAD_VERSION:
             raise CorruptPayload(f"payload version {version}, this decoder reads {PAYLOAD_VERSION}")
-        if (flags & 1) != (self.model.selector is not None):
+        if flags & ~(_MASKED | _TEMPORAL):
+            raise CorruptPayload(f"payload flags {flags:#04x} carry unknown bits")
+        if bool(flags & _MASKED) != (self.model.selector is not None):
             raise CorruptPayload("payload masking flag does not match the model")
         if ratio_code != _THRESHOLD and ratio_code > 10000:
             raise CorruptPayload(f"mask ratio code {ratio_code} out of range")

@@ -20,6 +20,7 @@ from codec.api import InputError
 from codec.determinism import deterministic
 from codec.models import BackboneConfig, MeanScaleHyperprior
 from codec.selector import TemporalMaskSelector, hard_mask
+from codec.temporal import TemporalPrior
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,8 @@ class SparcConfig:
     heads: int = 8
     mlp_ratio: int = 4
     use_selector: bool = True  # False: the plain backbone (the paper's MS-ILLM row)
+    temporal: bool = False  # entropy parameters also from the previous frame (codec.temporal)
+    temporal_width: int = 192
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -51,6 +54,21 @@ class CodingState:
     mask: np.ndarray  # (M, h, w) bool
     u: torch.Tensor  # (1, C_u, h, w), goes into the memory
     checksum: int
+    offsets: np.ndarray | None = None  # (M, h, w) float64 symbol means of the temporal prior
+
+
+@dataclass
+class TemporalContext:
+    """What the previous frame of a stream leaves both ends for the temporal prior."""
+
+    y_hat: torch.Tensor  # (1, M, h, w) its decoded latent, 0 where masked
+    mask: torch.Tensor  # (1, M, h, w) float, its mask
+    z_symbols: torch.Tensor  # (1, N, hz, wz) float, its hyper-latent symbols
+
+    def checksum(self, crc: int) -> int:
+        for t in (self.y_hat, self.mask, self.z_symbols):
+            crc = zlib.crc32(t.numpy().tobytes(), crc)
+        return crc
 
 
 class SPARC(nn.Module):
@@ -64,6 +82,8 @@ class SPARC(nn.Module):
                                  mlp_ratio=cfg.mlp_ratio)
             if cfg.use_selector else None
         )
+        self.temporal = (TemporalPrior(cfg.N, cfg.M, cfg.temporal_width)
+                         if cfg.temporal else None)
 
     # ---- training -------------------------------------------------------------------
     def forward(self, x: torch.Tensor, memory: torch.Tensor | None = None,
@@ -107,12 +127,23 @@ class SPARC(nn.Module):
 
     def coding_state(self, z_hat: torch.Tensor, memory: torch.Tensor | None,
                      state: np.ndarray | None, camera: int, mask_ratio: float | None,
-                     timings: dict | None = None) -> CodingState:
-        """Derive means, scale indices and mask exactly as both ends must."""
+                     timings: dict | None = None,
+                     context: TemporalContext | None = None) -> CodingState:
+        """Derive means, scale indices and mask exactly as both ends must.
+
+        With a temporal prior and the previous frame's ``context``, the scales (and
+        the symbols' offsets) come from the prior; the means and the mask do not.
+        """
         timings = {} if timings is None else timings
+        offsets = None
         with deterministic():
             t0 = time.perf_counter()
             means, scales, u = self.backbone.hyper_synthesis(z_hat)
+            if context is not None:
+                if self.temporal is None:
+                    raise InputError("a temporal context was given to a model without a prior")
+                d, scales = self.temporal.y_params(means, scales, context.y_hat, context.mask)
+                offsets = d[0].double().numpy()
             indexes = self.backbone.gaussian_conditional.build_indexes(scales)[0]
             t1 = time.perf_counter()
             state_t = torch.from_numpy(_state_array(state, self.cfg.state_dim)).unsqueeze(0)
@@ -130,7 +161,17 @@ class SPARC(nn.Module):
         checksum = zlib.crc32(np.packbits(mask).tobytes(), checksum)
         checksum = zlib.crc32(H.numpy().tobytes(), checksum)
         checksum = zlib.crc32(state_t.numpy().tobytes(), checksum)
-        return CodingState(means, indexes, mask, u, checksum)
+        if context is not None:
+            checksum = zlib.crc32(offsets.tobytes(), context.checksum(checksum))
+        return CodingState(means, indexes, mask, u, checksum, offsets)
+
+    def z_coding(self, context: TemporalContext) -> tuple[np.ndarray, np.ndarray]:
+        """Means (float64) and scale indices of z's symbols under the temporal prior."""
+        gc = self.backbone.gaussian_conditional
+        with deterministic():
+            means, scales = self.temporal.z_params(context.z_symbols)
+            indexes = gc.build_indexes(scales)
+        return means.double().numpy().reshape(-1), indexes.reshape(-1)
 
     def synthesize(self, y_hat: torch.Tensor) -> np.ndarray:
         """y_hat (1, M, h, w) -> HxWx3 uint8, on the deterministic path."""

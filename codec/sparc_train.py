@@ -22,20 +22,18 @@ import json
 import logging
 import math
 import pathlib
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 from safetensors.torch import load_file
-from tqdm import tqdm
 
 from codec.latent_cache import LatentCache
 from codec.losses import multi_camera_tilted_rate
 from codec.selector import hard_mask
 from codec.sparc import SPARC, SparcConfig
-from codec.train import _load_checkpoint, _save_checkpoint
+from codec.train import _load_checkpoint, run_checkpointed
 from codec.zoo import LoadedModel
 from codec.zoo import save as save_zoo
 from sparc_stream.config import ConfigError
@@ -77,6 +75,10 @@ class SparcTrainConfig:
         "help": "ablation: the selector never sees the previous frame"})
     no_state: bool = field(default=False, metadata={
         "help": "ablation: the selector's FiLM gets a zero robot state"})
+    distill: float = field(default=0.0, metadata={
+        "help": "weight of a feature-matching term beside the action loss: the frozen "
+                "policy's camera features of the decoded frame against those of the raw "
+                "frame (cached), normalized by their mean square; 0: the paper's loss"})
     val_rows: int = field(default=240, metadata={"help": "held-out observations evaluated"})
     checkpoint_every: int = field(default=100, metadata={"help": "steps between checkpoints"})
     cache_dir: str = field(default="runs/cache", metadata={"help": "latent caches live here"})
@@ -96,6 +98,8 @@ class SparcTrainConfig:
         if self.spacing % self.stride:
             raise ConfigError(f"--spacing {self.spacing} must be a multiple of --stride "
                               f"{self.stride} (the previous frame must be cached)")
+        if self.distill < 0:
+            raise ConfigError("--distill must be >= 0")
         if not 0.0 <= self.alpha <= 1.0 or self.lmbda < 0 or not 0 <= self.refresh_prob <= 1:
             raise ConfigError("need 0 <= alpha <= 1, lmbda >= 0, 0 <= refresh_prob <= 1")
 
@@ -109,8 +113,15 @@ def lr_at(cfg: SparcTrainConfig, step: int, peak: float) -> float:
 
 class SparcTrainer:
     def __init__(self, cfg: SparcTrainConfig, stage: str, base: LoadedModel, policy: Any,
-                 train: LatentCache, val: LatentCache):
+                 train: LatentCache, val: LatentCache,
+                 teacher: dict[int, torch.Tensor] | None = None):
+        """``teacher``: per cache (by id), the policy's camera features of the raw frames
+        (R, K, tokens, d), needed when ``cfg.distill`` > 0."""
         cfg.validate(stage)
+        if cfg.distill > 0 and not teacher:
+            raise ConfigError("--distill needs the raw frames' policy features")
+        self.teacher = teacher or {}
+        self.teacher_scale = {i: float(t.float().pow(2).mean()) for i, t in self.teacher.items()}
         if tuple(policy.cameras) != train.cameras:
             raise ConfigError(f"the policy reads {list(policy.cameras)}, the frames hold "
                               f"{list(train.cameras)}")
@@ -206,6 +217,12 @@ class SparcTrainer:
         }
         action = self.policy.action_loss(batch, generator=gen)
         loss = action
+        distill = torch.zeros(())
+        if cfg.distill > 0:
+            feats = self.policy.camera_features(batch["images"])
+            target = self.teacher[id(data)][rows].float()
+            distill = (feats - target).pow(2).mean() / self.teacher_scale[id(data)]
+            loss = loss + cfg.distill * distill
         rate = torch.zeros(())
         if self.model.selector is not None:
             rate = multi_camera_tilted_rate([bits[:, i] for i in range(k)],
@@ -216,6 +233,7 @@ class SparcTrainer:
             y_bits = (m * bits).flatten(2).sum(2)  # (B, K)
             stats = {
                 "loss": loss.item(), "action_loss": action.item(), "tilted_rate": rate.item(),
+                "distill": distill.item(),
                 "bpp": ((y_bits + data.z_bits[rows]) / pixels).mean(0).tolist(),
                 "mask_ratio": (1.0 - m.flatten(2).mean(2)).mean(0).tolist(),
             }
@@ -257,34 +275,14 @@ class SparcTrainer:
 
     def run(self, until: int | None = None) -> dict[str, Any]:
         """Train to ``cfg.steps`` (or stop at ``until``, checkpointed, to resume later)."""
-        cfg = self.cfg
-        stop = cfg.steps if until is None else min(until, cfg.steps)
-        if self.step == 0:
-            self.history.append({"step": 0, "val": self.evaluate(), "wall_s": 0.0})
-            log.info("step 0 (before training): %s", _brief(self.history[-1]["val"]))
-        t0, wall0 = time.monotonic(), self.wall_s
-        bar = tqdm(total=cfg.steps, initial=self.step, desc=f"train sparc {self.stage}",
-                   unit="step", mininterval=5.0)
-        window: list[dict] = []
-        while self.step < stop:
-            stats = self.train_step()
-            window.append(stats)
-            bar.update(1)
-            bar.set_postfix(act=f"{stats['action_loss']:.4f}",
-                            bpp="/".join(f"{v:.3f}" for v in stats["bpp"]),
-                            mask="/".join(f"{v:.2f}" for v in stats["mask_ratio"]))
-            self.wall_s = wall0 + time.monotonic() - t0
-            if self.step % cfg.checkpoint_every == 0 or self.step == stop:
-                train_mean = {k: np.mean([w[k] for w in window], axis=0).tolist()
-                              for k in window[0]}
-                window = []
-                self.history.append({"step": self.step, "train": train_mean,
-                                     "val": self.evaluate(), "wall_s": round(self.wall_s, 1)})
-                log.info("step %d: %s", self.step, _brief(self.history[-1]["val"]))
-                _save_checkpoint(self.out, self.model, self.opt, self.step,
-                                 dataclasses.replace(cfg), self.history)
-        bar.close()
-        return self.history[-1]
+        last = run_checkpointed(self, until, f"train sparc {self.stage}", lambda s: {
+            "act": f"{s['action_loss']:.4f}", "bpp": "/".join(f"{v:.3f}" for v in s["bpp"]),
+            "mask": "/".join(f"{v:.2f}" for v in s["mask_ratio"])})
+        log.info("step %d: %s", self.step, _brief(last["val"]))
+        return last
+
+    def trained_module(self) -> torch.nn.Module:
+        return self.model
 
     def ship(self, path: pathlib.Path, data_key: str) -> str:
         cfg, final = self.cfg, self.history[-1]

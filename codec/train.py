@@ -12,6 +12,7 @@ continues from the newest one.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -136,6 +137,39 @@ def _load_checkpoint(out: pathlib.Path, model, opt) -> tuple[int, list]:
             opt.state[p] = {k.split(".", 1)[1]: v for k, v in saved.items()
                             if k.startswith(f"{i}.")}
     return meta["step"], meta["history"]
+
+
+def run_checkpointed(trainer, until: int | None, desc: str, postfix) -> dict:
+    """The loop of a resumable trainer: train to ``trainer.cfg.steps`` (or stop at
+    ``until``), measuring and checkpointing every ``cfg.checkpoint_every`` steps.
+
+    ``trainer`` has ``cfg``, ``step``, ``history``, ``wall_s``, ``out``, ``opt``,
+    ``train_step()`` -> stats, ``evaluate()`` -> held-out figures and
+    ``trained_module()``; ``postfix(stats)`` gives the progress bar's figures.
+    """
+    cfg = trainer.cfg
+    stop = cfg.steps if until is None else min(until, cfg.steps)
+    if trainer.step == 0:
+        trainer.history.append({"step": 0, "val": trainer.evaluate(), "wall_s": 0.0})
+    t0, wall0 = time.monotonic(), trainer.wall_s
+    bar = tqdm(total=cfg.steps, initial=trainer.step, desc=desc, unit="step", mininterval=5.0)
+    window: list[dict] = []
+    while trainer.step < stop:
+        stats = trainer.train_step()
+        window.append(stats)
+        bar.update(1)
+        bar.set_postfix(**postfix(stats))
+        trainer.wall_s = wall0 + time.monotonic() - t0
+        if trainer.step % cfg.checkpoint_every == 0 or trainer.step == stop:
+            train_mean = {k: np.mean([w[k] for w in window], axis=0).tolist() for k in window[0]}
+            window = []
+            trainer.history.append({"step": trainer.step, "train": train_mean,
+                                    "val": trainer.evaluate(), "wall_s": round(trainer.wall_s, 1)})
+            log.info("%s: step %d", desc, trainer.step)
+            _save_checkpoint(trainer.out, trainer.trained_module(), trainer.opt, trainer.step,
+                             dataclasses.replace(cfg), trainer.history)
+    bar.close()
+    return trainer.history[-1]
 
 
 def _init_backbone(model: SPARC, name: str) -> dict:

@@ -17,7 +17,7 @@ import hashlib
 import json
 import pathlib
 import threading
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import torch
 from safetensors import SafetensorError
@@ -31,8 +31,10 @@ ZOO_DIR = pathlib.Path(__file__).parent / "zoo"
 INITIAL = {
     "sparc": SparcConfig(),
     "hyperprior": SparcConfig(use_selector=False),
+    "sparc-temporal": SparcConfig(temporal=True),
 }
 INIT_SEED = 0
+TEMPORAL_PRIOR = "temporal-prior"  # a manifest's "kind": weights that only compose a codec
 _INIT_LOCK = threading.Lock()
 
 
@@ -105,23 +107,22 @@ def alias_of(name: str) -> str | None:
 
     ``sparc`` is the default point of the SPARC ladder (``sparc-q*``): an alias, so the
     default can move along the ladder without shipping the same weights twice."""
+    target = (_manifest_of(name) or {}).get("alias")
+    return str(target) if target else None
+
+
+def _manifest_of(name: str) -> dict | None:
     manifest = ZOO_DIR / f"{name}.json"
     if pathlib.Path(name).suffix or not manifest.is_file():
         return None
     try:
-        target = json.loads(manifest.read_text()).get("alias")
+        return json.loads(manifest.read_text())
     except ValueError as e:
         raise ModelNotFound(f"{manifest}: not a codec manifest ({e})") from e
-    return str(target) if target else None
 
 
-def load(name_or_path: str = "sparc", _seen: tuple[str, ...] = ()) -> LoadedModel:
-    target = alias_of(name_or_path)
-    if target is not None:
-        if target in _seen or target == name_or_path:
-            raise ModelNotFound(f"zoo alias loop: {' -> '.join((*_seen, name_or_path, target))}")
-        return load(target, (*_seen, name_or_path))
-    path = weights_path(name_or_path)
+def _read_weights(path: pathlib.Path) -> tuple[dict, dict]:
+    """(state dict, manifest) of a .safetensors file whose hash its manifest records."""
     if not path.is_file():
         shipped = sorted(p.stem for p in ZOO_DIR.glob("*.safetensors"))
         raise ModelNotFound(f"no codec weights at {path} (shipped models: {shipped})")
@@ -130,8 +131,7 @@ def load(name_or_path: str = "sparc", _seen: tuple[str, ...] = ()) -> LoadedMode
         raise ModelNotFound(f"{path} has no manifest {manifest_path.name} beside it")
     try:
         manifest = json.loads(manifest_path.read_text())
-        config = manifest["config"]
-        expected = manifest["weights_hash"]
+        manifest["config"], manifest["weights_hash"]  # noqa: B018 (both required)
     except (ValueError, KeyError, TypeError) as e:
         raise ModelNotFound(f"{manifest_path}: not a codec manifest ({e!r} missing or "
                             "malformed)") from e
@@ -140,9 +140,59 @@ def load(name_or_path: str = "sparc", _seen: tuple[str, ...] = ()) -> LoadedMode
     except (SafetensorError, OSError) as e:
         raise ModelNotFound(f"{path}: not a safetensors file: {e}") from e
     actual = weights_hash(state)
-    if actual != expected:
-        raise WeightsMismatch(f"{path}: weights hash {actual} differs from {expected!r} in "
-                              f"{manifest_path.name}")
+    if actual != manifest["weights_hash"]:
+        raise WeightsMismatch(f"{path}: weights hash {actual} differs from "
+                              f"{manifest['weights_hash']!r} in {manifest_path.name}")
+    return state, manifest
+
+
+def _compose(name: str, manifest: dict, seen: tuple[str, ...]) -> LoadedModel:
+    """A zoo model made of a shipped codec plus a shipped temporal prior (codec.temporal):
+    ``{"compose": {"base": NAME, "temporal": NAME}}``, so no weights are shipped twice."""
+    parts = manifest.get("compose") or {}
+    if not isinstance(parts, dict) or set(parts) != {"base", "temporal"}:
+        raise ModelNotFound(f"{name}: 'compose' must name a base and a temporal prior")
+    base = load(parts["base"], (*seen, name))
+    prior_state, prior_manifest = _read_weights(weights_path(parts["temporal"]))
+    if prior_manifest.get("kind") != TEMPORAL_PRIOR:
+        raise ModelNotFound(f"{name}: {parts['temporal']} is not a temporal prior")
+    pc = prior_manifest["config"]
+    if (pc.get("N"), pc.get("M")) != (base.model.cfg.N, base.model.cfg.M):
+        raise CodecError(f"{name}: prior for N={pc.get('N')} M={pc.get('M')}, base "
+                         f"{parts['base']} has N={base.model.cfg.N} M={base.model.cfg.M}")
+    cfg = replace(base.model.cfg, temporal=True, temporal_width=int(pc["width"]))
+    model = SPARC(cfg)
+    model.load_state_dict(base.model.state_dict(), strict=False)
+    model.temporal.load_state_dict(prior_state)
+    loaded = _finish(model, {**base.manifest, **manifest, "config": cfg.to_dict(),
+                             "base": base.manifest, "temporal": prior_manifest})
+    expected = manifest.get("weights_hash")
+    if expected and expected != loaded.weights_hash:
+        raise WeightsMismatch(f"{name}: composed weights hash {loaded.weights_hash} differs "
+                              f"from {expected!r} in its manifest")
+    return loaded
+
+
+def load(name_or_path: str = "sparc", _seen: tuple[str, ...] = ()) -> LoadedModel:
+    target = alias_of(name_or_path)
+    if target is not None:
+        if target in _seen or target == name_or_path:
+            raise ModelNotFound(f"zoo alias loop: {' -> '.join((*_seen, name_or_path, target))}")
+        return load(target, (*_seen, name_or_path))
+    if name_or_path in _seen:
+        raise ModelNotFound(f"zoo loop: {' -> '.join((*_seen, name_or_path))}")
+    manifest = _manifest_of(name_or_path)
+    if manifest is not None and "compose" in manifest:
+        return _compose(name_or_path, manifest, _seen)
+    path = weights_path(name_or_path)
+    state, manifest = _read_weights(path)
+    if manifest.get("kind") == TEMPORAL_PRIOR:
+        composed = sorted(p.stem for p in ZOO_DIR.glob("*.json")
+                          if (_manifest_of(p.stem) or {}).get("compose", {}).get("temporal")
+                          == path.stem)
+        raise ModelNotFound(f"{path} is a temporal prior, not a codec; load a model that "
+                            f"composes it (shipped: {composed})")
+    config = manifest["config"]
     model = SPARC(_config_from(config))
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
@@ -159,3 +209,29 @@ def save(model: SPARC, path: pathlib.Path, manifest: dict) -> str:
     manifest = {**manifest, "config": model.cfg.to_dict(), "weights_hash": weights_hash(sd)}
     path.with_suffix(".json").write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest["weights_hash"]
+
+
+def save_temporal_prior(prior, path: pathlib.Path, manifest: dict) -> str:
+    """Write a temporal prior's weights + manifest (composed with a codec by a zoo entry)."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sd = {k: v.detach().cpu().contiguous() for k, v in prior.state_dict().items()}
+    save_file(sd, str(path))
+    width = prior.y_net[0].out_channels
+    manifest = {**manifest, "kind": TEMPORAL_PRIOR,
+                "config": {"N": prior.N, "M": prior.M, "width": width},
+                "weights_hash": weights_hash(sd)}
+    path.with_suffix(".json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest["weights_hash"]
+
+
+def save_composed(name: str, base: str, temporal: str, note: dict | None = None) -> str:
+    """Write ``codec/zoo/<name>.json`` composing ``base`` with the prior ``temporal``."""
+    manifest = {"compose": {"base": base, "temporal": temporal}, **(note or {})}
+    probe = {**manifest}
+    loaded = _compose(name, probe, ())
+    manifest["model_id"] = (f"{loaded.manifest['base']['model_id']}"
+                            f"-t{loaded.manifest['temporal']['weights_hash'][:8]}")
+    manifest["weights_hash"] = loaded.weights_hash
+    (ZOO_DIR / f"{name}.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return loaded.weights_hash

@@ -221,16 +221,22 @@ class FlowPolicy(nn.Module, Policy):
         x = resize(images.flatten(0, 1), self.config.input_size)
         return x.view(b, k, *x.shape[1:])
 
+    def camera_features(self, images: torch.Tensor, augment: bool = False,
+                        generator: torch.Generator | None = None) -> torch.Tensor:
+        """What the policy sees of each camera: (B, K, 3, H, W) -> (B, K, tokens, d)."""
+        b, k = images.shape[:2]
+        x = self.preprocess(images).flatten(0, 1)
+        if augment:
+            x = random_shift(x, self.config.shift_pad, generator)
+        return self.camera_encoder(x).view(b, k, -1, self.config.d_model)
+
     def encode_observation(
         self, images: torch.Tensor, state: torch.Tensor, instruction_ids: torch.Tensor,
         augment: bool = False, generator: torch.Generator | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Prefix tokens (B, N, d) and their padding mask (B, N), True = ignore."""
-        b, k = images.shape[:2]
-        x = self.preprocess(images).flatten(0, 1)
-        if augment:
-            x = random_shift(x, self.config.shift_pad, generator)
-        feats = self.camera_encoder(x).view(b, k, -1, self.config.d_model)
+        feats = self.camera_features(images, augment, generator)
+        b = images.shape[0]
         feats = feats + self.camera_emb[None, :, None, :] + self.patch_pos[None, None, :, :]
         state_tok = self.state_proj(self.state_norm.normalize(state))[:, None, :]
         instruction_ids = _trim_padding(instruction_ids)

@@ -35,3 +35,23 @@ def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame):
     decoded = SparcDecoder(sparc, camera="agentview").decode(masked, state)
     own, _ = sparc.model.reconstruct(frame, None, state, 0)
     np.testing.assert_array_equal(decoded, own)
+
+
+@pytest.mark.parametrize("name, base", [("sparc-temporal-q3", "sparc-q3"),
+                                        ("temporal", "hyperprior")])
+def test_the_temporal_prior_codes_a_repeated_frame_for_far_fewer_bytes(frame, name, base):
+    """A static scene: the second frame is predicted from the first, decoded exactly
+    as its base model decodes it; a refresh costs what the base model's frame costs."""
+    model, plain = load(name), load(base)
+    assert model.model.temporal is not None and model.manifest["temporal"]["trained"]
+    state = np.zeros(9, np.float32)
+    enc, dec = SparcEncoder(model, camera="agentview"), SparcDecoder(model, camera="agentview")
+    base_enc = SparcEncoder(plain, camera="agentview")
+    base_dec = SparcDecoder(plain, camera="agentview")
+    first, second = enc.encode(frame, state), enc.encode(frame, state)
+    base_first, base_second = base_enc.encode(frame, state), base_enc.encode(frame, state)
+    assert first.latent_bytes == base_first.latent_bytes  # a refresh codes without the prior
+    assert second.latent_bytes < 0.6 * base_second.latent_bytes, (second.latent_bytes,
+                                                                  base_second.latent_bytes)
+    for f, g in ((first, base_first), (second, base_second)):
+        np.testing.assert_array_equal(dec.decode(f, state), base_dec.decode(g, state))

@@ -24,11 +24,26 @@ def saved(tmp_path_factory):
     return path, want
 
 
-@pytest.mark.parametrize("name", sorted(p.stem for p in ZOO_DIR.glob("*.safetensors")))
+def _manifest(name):
+    return json.loads((ZOO_DIR / f"{name}.json").read_text())
+
+
+CODECS = sorted(p.stem for p in ZOO_DIR.glob("*.json") if "alias" not in _manifest(p.stem)
+                and _manifest(p.stem).get("kind") != "temporal-prior")
+
+
+@pytest.mark.parametrize("name", CODECS)
 def test_the_shipped_models_hash_to_their_manifests(name):
     lm = load(name)
-    manifest = json.loads((ZOO_DIR / f"{name}.json").read_text())
-    assert lm.weights_hash == manifest["weights_hash"] and manifest["trained"]
+    assert lm.weights_hash == _manifest(name)["weights_hash"] and lm.manifest["trained"]
+
+
+def test_a_temporal_prior_is_not_a_codec_but_composes_one():
+    with pytest.raises(ModelNotFound, match="temporal prior, not a codec.*sparc-temporal-q3"):
+        load("temporal-prior")
+    composed = load("sparc-temporal-q3")
+    assert composed.model.temporal is not None
+    assert composed.weights_hash != load("sparc-q3").weights_hash  # the prior is part of it
 
 
 def test_a_saved_model_loads_with_its_hash(saved):

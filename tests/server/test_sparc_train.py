@@ -180,3 +180,39 @@ def test_the_command_refuses_flags_its_stage_does_not_take(capsys):
     assert "takes no --N" in capsys.readouterr().err
     assert main(["train", "codec", "--stage", "joint", "--data", "x.hdf5"]) == 2
     assert "--val-data" in capsys.readouterr().err
+
+
+def test_distillation_targets_are_the_policys_view_of_the_raw_frames(setup):
+    from server.policy import load_policy
+    from sparc_stream.dataset import iter_demos
+
+    tmp, paths, backbone, policy_path = setup
+    policy = load_policy(policy_path)
+    policy.eval()
+    base = load(str(backbone))
+    val = latent_cache.cached(base.model, base.weights_hash, [str(paths["val"])], 2,
+                              tmp / "cache")
+    feats = latent_cache.teacher_features(val, policy.camera_features, "t", tmp / "cache")
+    assert feats.shape[:2] == (len(val), len(CAMERAS))
+    demo = next(iter_demos(paths["val"], cameras=CAMERAS))  # row 3 is step 6 of demo 0
+    raw = torch.from_numpy(np.stack([demo.images[c][6] for c in CAMERAS]))[None]
+    with torch.no_grad():
+        expected = policy.camera_features(raw.permute(0, 1, 4, 2, 3).float() / 255.0)[0]
+    torch.testing.assert_close(feats[3].float(), expected, rtol=1e-2, atol=1e-2)
+    # Loaded again from disk, not recomputed.
+    again = latent_cache.teacher_features(val, None, "t", tmp / "cache")
+    assert torch.equal(again, feats)
+
+    with pytest.raises(ConfigError, match="distill"):
+        _trainer(setup, "warmup", "d0", steps=2, distill=1.0)
+    train = latent_cache.cached(base.model, base.weights_hash, [str(paths["train"])], 2,
+                                tmp / "cache")
+    teacher = {id(train): latent_cache.teacher_features(train, policy.camera_features, "u",
+                                                        tmp / "cache"), id(val): feats}
+    cfg = SparcTrainConfig(data=[str(paths["train"])], val_data=[str(paths["val"])],
+                           out=str(tmp / "d1"), batch=3, val_rows=6, steps=2, distill=0.5)
+    trainer = SparcTrainer(cfg, "warmup", base, policy, train, val, teacher)
+    stats = trainer.evaluate()
+    assert stats["distill"] > 0
+    assert stats["loss"] == pytest.approx(stats["action_loss"] + 0.5 * stats["distill"],
+                                          rel=1e-5)
