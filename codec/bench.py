@@ -49,12 +49,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", type=pathlib.Path, default=None, help="write a PNG bar chart here")
 
 
-def backbone_only(loaded: LoadedModel) -> LoadedModel:
-    """The same weights without the selector: the paper's unmasked (MS-ILLM) row."""
-    cfg = dataclasses.replace(loaded.model.cfg, use_selector=False)
+def variant(loaded: LoadedModel, selector: bool, temporal: bool) -> LoadedModel:
+    """The same weights with or without the selector (without: the paper's unmasked
+    MS-ILLM row) and with or without the temporal prior (codec.temporal)."""
+    cfg = dataclasses.replace(loaded.model.cfg, use_selector=selector, temporal=temporal)
     model = SPARC(cfg)
-    model.backbone.load_state_dict(loaded.model.backbone.state_dict())
-    return _finish(model, {**loaded.manifest, "model_id": loaded.model_id + "-noselector"})
+    state = {k: v for k, v in loaded.model.state_dict().items()
+             if (selector or not k.startswith("selector."))
+             and (temporal or not k.startswith("temporal."))}
+    model.load_state_dict(state)
+    suffix = ("" if selector else "-noselector") + ("" if temporal else "-notemporal")
+    return _finish(model, {**loaded.manifest, "model_id": loaded.model_id + suffix})
 
 
 def _frames(size: int, n: int, source: pathlib.Path | None) -> list[np.ndarray]:
@@ -66,7 +71,9 @@ def _frames(size: int, n: int, source: pathlib.Path | None) -> list[np.ndarray]:
 
     demo = next(iter(read_demos(source)))
     cam = next(iter(demo.images.values()))
-    picks = [cam[i % len(cam)] for i in range(n)]
+    # One frame per executed chunk (8 control steps), as the stream sends them: what a
+    # temporal prior is given to predict from.
+    picks = [cam[(8 * i) % len(cam)] for i in range(n)]
     return [cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in picks]
 
 
@@ -107,8 +114,9 @@ def bench_row(loaded: LoadedModel, size: int, ratio: float | None, frames, warmu
     state = np.zeros(loaded.model.cfg.state_dim, np.float32)
     series: dict[str, list[float]] = {}
     # Unmasked rows code every entry, so their bytes can be held to -log2 p: once per frame,
-    # outside the timed encode and decode.
-    estimates = None if ratio else [estimated_latent_bytes(loaded, f) for f in frames]
+    # outside the timed encode and decode (the backbone's p: not a temporal model's).
+    estimates = (None if ratio or loaded.model.temporal is not None
+                 else [estimated_latent_bytes(loaded, f) for f in frames])
     before = _rss_kib("VmRSS")
     can_reset = _peak_rss_reset()
     for i in range(warmup + repeats):
@@ -142,14 +150,17 @@ def run_bench(args) -> dict:
     sparc = load(args.model)
     if sparc.model.selector is None:
         raise SystemExit(f"{args.model} has no mask selector; pass a SPARC model")
-    plain = backbone_only(sparc)
+    # A model with a temporal prior is timed with and without it, side by side.
+    priors = (False, True) if sparc.model.temporal is not None else (False,)
+    models = {("backbone" if not sel else "sparc") + ("+temporal" if t else ""):
+              variant(sparc, sel, t) for t in priors for sel in (False, True)}
     rows = []
-    plan = [(s, "backbone", None) for s in args.sizes]
-    plan += [(s, "sparc", r) for s in args.sizes for r in args.ratios]
+    plan = [(s, name, None) for s in args.sizes for name in models if name.startswith("backbone")]
+    plan += [(s, name, r) for s in args.sizes for name in models if name.startswith("sparc")
+             for r in args.ratios]
     for size, name, ratio in tqdm(plan, desc="bench codec", unit="row"):
         frames = _frames(size, 8, args.frames)
-        model = plain if name == "backbone" else sparc
-        row = bench_row(model, size, ratio, frames, args.warmup, args.repeats)
+        row = bench_row(models[name], size, ratio, frames, args.warmup, args.repeats)
         rows.append({"codec": name, "size": size, "mask_ratio": ratio, **row})
     for r in rows:
         base = next(b for b in rows if b["codec"] == "backbone" and b["size"] == r["size"])
@@ -165,7 +176,7 @@ def run_bench(args) -> dict:
 
 
 def print_table(result: dict) -> None:
-    cols = [("codec", "{:<8}"), ("size", "{:>4}"), ("mask_ratio", "{:>5}"),
+    cols = [("codec", "{:<16}"), ("size", "{:>4}"), ("mask_ratio", "{:>5}"),
             ("enc.main_enc_ms", "{:>7.2f}"), ("dec.main_dec_ms", "{:>7.2f}"),
             ("enc.hyper_enc_ms", "{:>6.2f}"), ("dec.hyper_dec_ms", "{:>6.2f}"),
             ("enc.hyper_entropy_enc_ms", "{:>6.2f}"), ("dec.hyper_entropy_dec_ms", "{:>6.2f}"),
@@ -178,13 +189,15 @@ def print_table(result: dict) -> None:
              "y-enc", "y-dec", "total", "ent×", "bytes", "b/est", "syms", "MiB"]
     print(f"model {result['model']} ({'trained' if result['trained'] else 'untrained'}), "
           f"{result['threads']} threads, medians of {result['repeats']} frames, ms")
-    print(" ".join(f"{h:>7}" for h in heads))
+    print(f"{heads[0]:<16} " + " ".join(f"{h:>7}" for h in heads[1:]))
     for r in result["rows"]:
         cells = []
         for key, fmt in cols:
             v = r.get(key)
             if v is None:
                 cells.append(f"{'-':>7}")
+            elif key == "codec":
+                cells.append(fmt.format(v))
             elif key == "peak_rss_mib":
                 cells.append(f"{v:>7.0f}")
             else:

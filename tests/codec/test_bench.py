@@ -29,3 +29,20 @@ def test_bench_writes_rows_that_follow_the_mask(tmp_path, capsys):
     assert "bytes_vs_estimate" not in half
     assert png.stat().st_size > 0
     assert "b/est" in capsys.readouterr().out
+
+
+def test_a_temporal_model_is_timed_with_and_without_its_prior(tmp_path):
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    out = tmp_path / "bench.json"
+    args = parser.parse_args(["--model", "sparc-temporal-q3", "--sizes", "128", "--ratios",
+                              "0.5", "--repeats", "3", "--warmup", "1", "--threads", "1",
+                              "--json", str(out)])
+    assert run(args) == 0
+    rows = {r["codec"]: r for r in json.loads(out.read_text())["rows"]}
+    assert set(rows) == {"backbone", "backbone+temporal", "sparc", "sparc+temporal"}
+    for name in ("backbone", "sparc"):
+        plain, temporal = rows[name], rows[name + "+temporal"]
+        assert temporal["coded_symbols"] == plain["coded_symbols"]  # same symbols ...
+        assert temporal["latent_bytes"] < plain["latent_bytes"]  # ... for fewer bytes
+    assert "bytes_vs_estimate" not in rows["backbone+temporal"]
