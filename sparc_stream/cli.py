@@ -21,6 +21,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench codec": ("codec.bench", "per-component codec latency, memory and bytes (paper Table 2)"),
     "bench sweep": ("sim_client.sweep", "closed-loop success vs bpp over codec settings "
                     "(resumable cells, parallel episodes)"),
+    "bench link": ("sparc_stream.link_bench", "the real daemons over an emulated constrained "
+                   "uplink: success, latency, stalls, bytes and drops per codec and link"),
     "train codec": ("server.codec_train_cli", "train the learned codec"),
     "train policy": ("server.train_cli", "train the default flow-matching policy"),
     "record": ("sim_client.record", "record scripted-expert demonstrations to robomimic HDF5"),

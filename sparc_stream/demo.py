@@ -47,32 +47,20 @@ ROLES = ("server", "edge", "sim")  # start order; they stop in reverse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", default="lift", help="task to run (lift, stack, pickplacecan)")
-    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
-                   help="episodes to run (default %(default)s: under a minute lockstep, about two "
-                        "minutes realtime on 2 CPU cores)")
-    p.add_argument("--seed", type=int, default=DEFAULT_SEED,
-                   help="episode i uses seed SEED + i, as `sparc eval` does")
+    add_episode_arguments(p, DEFAULT_EPISODES, f"{DEFAULT_EPISODES}: under a minute lockstep, "
+                          "about two minutes realtime on 2 CPU cores")
     # Lockstep by default: on a CPU-only machine the answer comes ~3 control steps late at
     # 20 Hz and the shipped policy, trained without latency, loses Lift episodes to it
     # (13-17/20 realtime vs 20/20 lockstep on seeds 42-61, results/demo_*.json).
     p.add_argument("--run-mode", choices=("realtime", "lockstep"), default="lockstep",
                    help="lockstep: the sim waits for every chunk (reproduces `sparc eval`); "
                         "realtime: 20 Hz wall clock with the async action queue")
-    p.add_argument("--control-freq", type=float, default=20.0,
-                   help="realtime: control steps per wall-clock second; below the env's 20 Hz "
-                        "the sim runs in slow motion, for machines too slow to serve 20 Hz")
-    p.add_argument("--aggregation", default=None, choices=AGGREGATIONS,
-                   help="realtime: how overlapping chunks merge (default: the sim's, "
-                        f"{SimConfig().aggregation})")
+    add_realtime_arguments(p)
     p.add_argument("--extra-latency-ms", type=float, default=0.0,
                    help="realtime: hold every action chunk back this much longer at the robot "
                         "(emulates a slow uplink)")
     p.add_argument("--extra-jitter-ms", type=float, default=0.0,
                    help="realtime: plus a uniform random delay up to this")
-    p.add_argument("--committed", choices=("auto", "off"), default="auto",
-                   help="realtime: send the policy the actions the robot is committed to "
-                        "(auto: when the server's policy conditions on them)")
     p.add_argument("--codec", default="hyperprior",
                    help="codec of every camera stream (any codec.registry name: hyperprior, "
                         "sparc, jpeg, webp, h264, raw, ...)")
@@ -81,16 +69,49 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "side gets the options its constructor takes")
     p.add_argument("--codec-weights", default="",
                    help="weights of a learned codec (empty: the shipped codec/zoo model)")
-    p.add_argument("--policy-path", default="",
-                   help="policy checkpoint (empty: the shipped server/zoo/default_policy)")
-    p.add_argument("--image-size", type=int, default=128, help="camera frame side in pixels")
-    p.add_argument("--threads", type=int, default=1, help="torch threads of edge and server")
+    add_daemon_arguments(p)
     p.add_argument("--json", type=pathlib.Path, default=None, help="write the figures here")
     p.add_argument("--rerun", type=pathlib.Path, default=None, metavar="PATH.rrd",
                    help="record camera and decoded frames, bit allocation, masks, bpp, "
                         "latency and actions to this rerun file")
     p.add_argument("--workdir", type=pathlib.Path, default=None,
                    help="logs and results of the children (default: runs/demo/<time>)")
+    add_supervision_arguments(p)
+
+
+def add_episode_arguments(p: argparse.ArgumentParser, episodes: int | None,
+                          default_help: str) -> None:
+    """--task, --episodes, --seed (shared with `sparc bench link`)."""
+    p.add_argument("--task", default="lift", help="task to run (lift, stack, pickplacecan)")
+    p.add_argument("--episodes", type=int, default=episodes,
+                   help=f"episodes to run (default {default_help})")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                   help="episode i uses seed SEED + i, as `sparc eval` does")
+
+
+def add_realtime_arguments(p: argparse.ArgumentParser) -> None:
+    """How the realtime robot runs (shared with `sparc bench link`)."""
+    p.add_argument("--control-freq", type=float, default=20.0,
+                   help="realtime: control steps per wall-clock second; below the env's 20 Hz "
+                        "the sim runs in slow motion, for machines too slow to serve 20 Hz")
+    p.add_argument("--aggregation", default=None, choices=AGGREGATIONS,
+                   help="realtime: how overlapping chunks merge (default: the sim's, "
+                        f"{SimConfig().aggregation})")
+    p.add_argument("--committed", choices=("auto", "off"), default="auto",
+                   help="realtime: send the policy the actions the robot is committed to "
+                        "(auto: when the server's policy conditions on them)")
+
+
+def add_daemon_arguments(p: argparse.ArgumentParser) -> None:
+    """Policy, frame size and threads of the daemons (shared with `sparc bench link`)."""
+    p.add_argument("--policy-path", default="",
+                   help="policy checkpoint (empty: the shipped server/zoo/default_policy)")
+    p.add_argument("--image-size", type=int, default=128, help="camera frame side in pixels")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of edge and server")
+
+
+def add_supervision_arguments(p: argparse.ArgumentParser) -> None:
+    """Start-up, run and stop timeouts of the children (shared with `sparc bench link`)."""
     p.add_argument("--startup-timeout", type=float, default=300.0,
                    help="seconds the sim waits for the edge and the server to come up")
     p.add_argument("--timeout", type=float, default=None,
@@ -131,11 +152,23 @@ def _zenoh(listen: str, connect: list[str], config: pathlib.Path) -> list[str]:
             str(config), "--no-multicast-scouting", "--no-gossip-scouting"]
 
 
+BASE_ARGV = [sys.executable, "-m", "sparc_stream.cli", "--log-level=INFO"]
+
+
+def demo_links(eps: dict[str, str]) -> dict[str, list[str]]:
+    """Who connects to whom in the demo: every peer to those started before it."""
+    return {"server": [eps["observer"]], "edge": [eps["observer"], eps["server"]],
+            "sim": [eps["observer"], eps["server"], eps["edge"]]}
+
+
 def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib.Path,
-                edge_opts: dict, server_opts: dict) -> dict[str, list[str]]:
-    """The command line of each daemon; every peer connects to those started before it."""
+                edge_opts: dict, server_opts: dict,
+                links: dict[str, list[str]] | None = None) -> dict[str, list[str]]:
+    """The command line of each daemon: it listens on ``eps[role]`` and connects to
+    ``links[role]`` (default :func:`demo_links`)."""
+    links = links or demo_links(eps)
     # One token: the CLI finds the subcommand among the words that do not start with "-".
-    base = [sys.executable, "-m", "sparc_stream.cli", "--log-level=INFO"]
+    base = BASE_ARGV
     common = ["--robot", ROBOT, "--telemetry-period-s", "1.0"]
     codec = ["--codec", args.codec, *(["--codec-weights", args.codec_weights]
                                       if args.codec_weights else [])]
@@ -146,10 +179,10 @@ def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib
                    *(["--policy-path", args.policy_path] if args.policy_path else []),
                    "--threads", str(args.threads),
                    *(["--rerun", str(workdir / "server.rrd")] if args.rerun else []),
-                   *_zenoh(eps["server"], [eps["observer"]], zconf)],
+                   *_zenoh(eps["server"], links["server"], zconf)],
         "edge": [*base, "edge", *common, *codec, *_kv(edge_opts), *size,
                  "--threads", str(args.threads),
-                 *_zenoh(eps["edge"], [eps["observer"], eps["server"]], zconf)],
+                 *_zenoh(eps["edge"], links["edge"], zconf)],
         "sim": [*base, "sim", *common, "--task", args.task, *size, "--seeds", *seeds,
                 "--run-mode", args.run_mode, "--control-freq", str(args.control_freq),
                 *(["--aggregation", args.aggregation] if args.aggregation else []),
@@ -158,11 +191,11 @@ def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib
                 "--results-json", str(workdir / "sim.json"),
                 "--startup-timeout-s", str(args.startup_timeout),
                 *(["--rerun", str(workdir / "sim.rrd")] if args.rerun else []),
-                *_zenoh(eps["sim"], [eps["observer"], eps["server"], eps["edge"]], zconf)],
+                *_zenoh(eps["sim"], links["sim"], zconf)],
     }
 
 
-def _write_zenoh_config(workdir: pathlib.Path) -> pathlib.Path:
+def write_zenoh_config(workdir: pathlib.Path) -> pathlib.Path:
     path = workdir / "zenoh.json5"
     path.write_text(json.dumps({"transport": TRANSPORT}, indent=2) + "\n")
     return path
@@ -204,12 +237,14 @@ def _wait_for_sim(group: Group, sim_log: pathlib.Path, timeout: float | None) ->
         time.sleep(0.25)
 
 
-def _raise_interrupt(signum, frame):
+def raise_interrupt(signum, frame):
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
-def _supervise(args, group: Group, observer_cfg: ZenohConfig, workdir: pathlib.Path):
-    """Run the children until the sim is done; stop them all, whatever happens. The observer."""
+def supervise(args, group: Group, observer_cfg: ZenohConfig, workdir: pathlib.Path,
+              settle_s: float = 0.0):
+    """Run the children until the sim is done (then ``settle_s`` more, for the others' last
+    telemetry); stop them all, whatever happens. The observer."""
     with open_session(observer_cfg) as zs:
         observer = demo_capture.Observer(zs, ROBOT, capture=args.rerun is not None)
         try:
@@ -217,6 +252,9 @@ def _supervise(args, group: Group, observer_cfg: ZenohConfig, workdir: pathlib.P
             code = _wait_for_sim(group, workdir / "sim.log", args.timeout)
             if code != 0:
                 raise next(c for c in group.children if c.name == "sim").failure()
+            if settle_s > 0:
+                time.sleep(settle_s)
+                group.check(allowed=("sim",))
         finally:
             # A second Ctrl-C must not cut the shutdown short and leave children behind;
             # SIGKILL after --stop-timeout bounds it.
@@ -239,7 +277,7 @@ def run_demo(args) -> int:
     edge_opts, server_opts = split_codec_options(args.codec, _options(args.codec_option))
     workdir = args.workdir or pathlib.Path("runs/demo") / time.strftime("%Y%m%d-%H%M%S")
     workdir.mkdir(parents=True, exist_ok=True)
-    zconf = _write_zenoh_config(workdir)
+    zconf = write_zenoh_config(workdir)
     eps = {name: loopback() for name in (*ROLES, "observer")}
     argvs = child_argvs(args, eps, workdir, zconf, edge_opts, server_opts)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -249,9 +287,9 @@ def run_demo(args) -> int:
     print(f"sparc demo: {args.episodes} {args.task} episodes, codec {args.codec}, "
           f"{args.run_mode}; logs in {workdir}", flush=True)
     t0 = time.perf_counter()
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    previous = signal.signal(signal.SIGTERM, raise_interrupt)
     try:
-        observer = _supervise(args, group, observer_cfg, workdir)
+        observer = supervise(args, group, observer_cfg, workdir)
     except (ChildFailed, TimeoutError) as e:
         print(f"sparc demo failed: {e}", file=sys.stderr)
         return EXIT_FAILED

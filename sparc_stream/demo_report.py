@@ -59,7 +59,7 @@ def stage_samples(records: list[dict], cameras: tuple[str, ...]) -> dict[str, li
     return out
 
 
-def _percentiles(values: list[float]) -> dict[str, float | None]:
+def percentiles(values: list[float]) -> dict[str, float | None]:
     if not values:
         return {"n": 0, "p50": None, "p95": None, "mean": None}
     a = np.asarray(values, dtype=np.float64)
@@ -91,11 +91,11 @@ def summarize(sim: dict[str, Any], cameras: tuple[str, ...], height: int,
         "timeouts": sum(e["timeouts"] for e in episodes),
         "observations": sum(e["observations"] for e in episodes),
         "chunks": len(records),
-        "bpp": _percentiles(bpp),
-        "wire_bytes_per_obs": _percentiles(wire_bytes),
-        "payload_bytes_per_obs": _percentiles(payload),
-        "raw_bytes_per_obs": _percentiles([r["raw_bytes"] for r in records]),
-        "latency_ms": {s: _percentiles(v) for s, v in stage_samples(records, cameras).items()},
+        "bpp": percentiles(bpp),
+        "wire_bytes_per_obs": percentiles(wire_bytes),
+        "payload_bytes_per_obs": percentiles(payload),
+        "raw_bytes_per_obs": percentiles([r["raw_bytes"] for r in records]),
+        "latency_ms": {s: percentiles(v) for s, v in stage_samples(records, cameras).items()},
     }
 
 

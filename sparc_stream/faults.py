@@ -15,18 +15,28 @@ offered to it (a key, its topic kind, its bytes) is, for the kinds named in
 * delayed by ``delay_ms`` plus a uniform ``[0, jitter_ms)``; messages go out in
   order of their due time, so jitter can reorder them too, as netem's does.
 
-Other kinds (telemetry, by default) pass untouched and at once. The decisions come
+Other kinds (telemetry, by default) pass untouched and at once. With a
+:class:`RateLimit` every message of every kind then crosses a link of that rate:
+messages leave one after another, each taking ``len * 8 / rate`` seconds (what
+``tc ... tbf`` does with a burst of one message), so a stream that does not fit
+queues; a message that would take the bytes waiting beyond ``queue_bytes`` is
+dropped at the tail (``overflow``), never blocking the sender. The delay above
+is added after the link (the propagation delay). The decisions come
 from one ``random.Random`` per shaper, seeded with ``seed`` and the shaper's name,
 with five draws per faultable message whatever the branch (plus those that pick
 the bytes to corrupt), so one message sequence always meets the same faults. Each
 action is counted per kind, under the shaper's name: ``<name>.forwarded.<kind>``
-(messages sent on, duplicates included), ``<name>.dropped.<kind>``, and likewise
-``corrupted``, ``duplicated``, ``delayed``, ``held``, ``reordered`` (a held message
-overtaken by the next) and ``hold_expired``.
+(messages sent on, duplicates included) with their bytes in ``<name>.bytes.<kind>``,
+``<name>.dropped.<kind>``, and likewise ``corrupted``, ``duplicated``, ``delayed``,
+``held``, ``reordered`` (a held message overtaken by the next), ``hold_expired``
+and ``overflow`` (dropped at the rate limit's queue bound); each message's time in
+the rate limit's queue, its own transmission included, is the timing
+``<name>.queue_ms``.
 """
 
 from __future__ import annotations
 
+import collections
 import heapq
 import itertools
 import logging
@@ -85,6 +95,51 @@ class FaultConfig:
                     or self.delay_ms or self.jitter_ms)
 
 
+@dataclass
+class RateLimit:
+    """A link of ``kbit`` kbit/s (0: unlimited) with at most ``queue_bytes`` waiting."""
+
+    kbit: float = field(default=0.0, metadata={
+        "help": "link rate in kbit/s (1000 bits); 0: unlimited"})
+    queue_bytes: int = field(default=256 * 1024, metadata={
+        "help": "bytes that may wait for the link (the message on it included); a message "
+                "that does not fit is dropped"})
+
+    def validate(self) -> None:
+        k = self.kbit
+        if not (isinstance(k, (int, float)) and math.isfinite(k) and k >= 0):
+            raise ConfigError(f"rate kbit={k!r} must be a non-negative number (0: unlimited)")
+        if not (isinstance(self.queue_bytes, int) and self.queue_bytes > 0):
+            raise ConfigError(f"queue_bytes={self.queue_bytes!r} must be a positive integer")
+
+    def active(self) -> bool:
+        return self.kbit > 0
+
+
+class Link:
+    """The rate limit's queue: when a message offered now leaves it, or None when the
+    queue bound drops it. Not thread-safe (the shaper holds its lock)."""
+
+    def __init__(self, rate: RateLimit) -> None:
+        rate.validate()
+        self.rate = rate
+        self._free_at = 0.0  # when the last message accepted has left
+        self._waiting: collections.deque[tuple[float, int]] = collections.deque()
+        self._queued = 0  # bytes of the messages in _waiting
+
+    def depart(self, now: float, nbytes: int) -> float | None:
+        if not self.rate.active():
+            return now
+        while self._waiting and self._waiting[0][0] <= now:
+            self._queued -= self._waiting.popleft()[1]
+        if self._queued + nbytes > self.rate.queue_bytes:
+            return None
+        self._free_at = max(now, self._free_at) + nbytes * 8 / (self.rate.kbit * 1e3)
+        self._waiting.append((self._free_at, nbytes))
+        self._queued += nbytes
+        return self._free_at
+
+
 def corrupt_bytes(data: bytes, rng: random.Random) -> bytes:
     """``data`` with 1 to 3 bytes XORed with a non-zero byte (positions may repeat)."""
     if not data:
@@ -96,15 +151,18 @@ def corrupt_bytes(data: bytes, rng: random.Random) -> bytes:
 
 
 class Shaper:
-    """Applies :class:`FaultConfig` to the messages offered, sending them on via ``emit``.
+    """Applies :class:`FaultConfig` (and a :class:`RateLimit`, if given) to the messages
+    offered, sending them on via ``emit``.
 
     ``offer`` is called from Zenoh callback threads; ``emit`` runs on the shaper's
     own thread, which also releases held and delayed messages when they are due.
     """
 
-    def __init__(self, faults: FaultConfig, emit: Emit, metrics: Metrics, name: str) -> None:
+    def __init__(self, faults: FaultConfig, emit: Emit, metrics: Metrics, name: str,
+                 rate: RateLimit | None = None) -> None:
         faults.validate()
         self.faults = faults
+        self._link = Link(rate or RateLimit())
         self.name = name
         self._emit = emit
         self._metrics = metrics
@@ -121,7 +179,7 @@ class Shaper:
         f = self.faults
         if kind not in f.kinds:
             with self._cond:
-                self._push(time.monotonic(), key, kind, payload)
+                self._transmit(time.monotonic(), 0.0, key, kind, payload)
             return
         with self._cond:
             u_drop, u_corrupt, u_dup, u_reorder = (self._rng.random() for _ in range(4))
@@ -141,10 +199,10 @@ class Shaper:
             held = self._held.pop(key, None)
             if held is not None:  # this one overtakes the held one
                 for _ in range(copies):
-                    self._push(now + delay, key, kind, payload)
+                    self._transmit(now, delay, key, kind, payload)
                 _, hkind, hpayload, hcopies = held
                 for _ in range(hcopies):
-                    self._push(now + delay, key, hkind, hpayload)
+                    self._transmit(now, delay, key, hkind, hpayload)
                 self._count("reordered", hkind)
             elif u_reorder < f.reorder:
                 self._held[key] = (now + f.hold_ms / 1e3, kind, payload, copies)
@@ -152,7 +210,7 @@ class Shaper:
                 self._cond.notify()
             else:
                 for _ in range(copies):
-                    self._push(now + delay, key, kind, payload)
+                    self._transmit(now, delay, key, kind, payload)
 
     def _count(self, action: str, kind: str) -> None:
         self._metrics.count(f"{self.name}.{action}.{kind}")
@@ -163,6 +221,16 @@ class Shaper:
             self._closed = True
             self._cond.notify()
         self._thread.join(5.0)
+
+    def _transmit(self, now: float, delay: float, key: str, kind: str, payload: bytes) -> None:
+        """Through the rate limit's queue (or dropped at its bound), then ``delay`` later out."""
+        left = self._link.depart(now, len(payload))
+        if left is None:
+            self._count("overflow", kind)
+            return
+        if self._link.rate.active():
+            self._metrics.observe(f"{self.name}.queue_ms", (left - now) * 1e3)
+        self._push(left + delay, key, kind, payload)
 
     def _push(self, due: float, key: str, kind: str, payload: bytes) -> None:
         heapq.heappush(self._due, (due, next(self._order), key, kind, payload))
@@ -178,7 +246,7 @@ class Shaper:
                     _, kind, payload, copies = self._held.pop(key)
                     self._count("hold_expired", kind)
                     for _ in range(copies):
-                        self._push(now, key, kind, payload)
+                        self._transmit(now, 0.0, key, kind, payload)
                 ready = []
                 while self._due and self._due[0][0] <= now:
                     ready.append(heapq.heappop(self._due))
@@ -196,6 +264,7 @@ class Shaper:
             unexpected(self._metrics, f"relay_{self.name}", f"message on {key}", e)
             return
         self._count("forwarded", kind)
+        self._metrics.count(f"{self.name}.bytes.{kind}", len(payload))
 
 
 def kind_of(key: str) -> str | None:

@@ -17,8 +17,12 @@ republishes, key expressions and bytes unchanged, with each topic's own QoS:
 Messages are not decoded: each direction has a :class:`sparc_stream.faults.Shaper`
 that drops, duplicates, reorders, delays and corrupts them at the seeded rates of
 ``--drop``, ``--duplicate``, ... (``--fault-directions`` picks the directions,
-``--kinds`` the topics). What it did is counted per kind (``up.dropped.frame``,
-``down.forwarded.actions``, ...), logged every ``--stats-period-s`` and at exit.
+``--kinds`` the topics), and sends them through a link of ``--up-kbit`` /
+``--down-kbit`` with a tail-drop queue of ``--queue-bytes`` (a constrained
+uplink: a stream that does not fit queues, then loses messages at the bound).
+What it did is counted per kind (``up.dropped.frame``, ``up.overflow.frame``,
+``up.bytes.frame``, ``down.forwarded.actions``, ...), logged every
+``--stats-period-s`` and at exit, and with ``--stats-json`` written to a file at exit.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ import zenoh
 
 from sparc_stream import keys
 from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_from_args
-from sparc_stream.faults import FaultConfig, Shaper, kind_of
+from sparc_stream.faults import FaultConfig, RateLimit, Shaper, kind_of
 from sparc_stream.runtime import handle_signals
 from sparc_stream.session import TOPICS, SessionError, ZenohConfig, open_session
 from sparc_stream.telemetry import Metrics
@@ -51,16 +55,22 @@ class Relay:
     """Two sessions and the shapers between them; ``with Relay(...) as r:`` runs it.
 
     ``edge`` and ``server`` are the two sides' Zenoh options; ``faults`` applies to
-    the ``directions`` named (``up``, ``down``). ``counters()`` says what was done.
+    the ``directions`` named (``up``, ``down``), ``rates`` (direction -> its link's
+    :class:`RateLimit`) to those it names. ``counters()`` says what was done.
     """
 
     def __init__(self, edge: ZenohConfig, server: ZenohConfig, faults: FaultConfig | None = None,
-                 robot: str = "*", directions: tuple[str, ...] = ("up", "down")) -> None:
+                 robot: str = "*", directions: tuple[str, ...] = ("up", "down"),
+                 rates: dict[str, RateLimit] | None = None) -> None:
         faults = faults or FaultConfig()
         faults.validate()
-        unknown = [d for d in directions if d not in DIRECTIONS]
+        rates = dict(rates or {})
+        unknown = [d for d in (*directions, *rates) if d not in DIRECTIONS]
         if unknown:
             raise ConfigError(f"directions {unknown} are not of {tuple(DIRECTIONS)}")
+        for rate in rates.values():
+            rate.validate()
+        self._rates = rates
         if robot != "*":
             keys.check_name(robot, "robot")
         self.robot, self.metrics = robot, Metrics("relay")
@@ -79,7 +89,7 @@ class Relay:
                 self._sessions[side] = open_session(self._configs[side])
             for direction, (src, dst, kinds) in DIRECTIONS.items():
                 shaper = Shaper(self._faults[direction], self._emitter(dst), self.metrics,
-                                direction)
+                                direction, self._rates.get(direction))
                 self._shapers[direction] = shaper
                 for kind in kinds:
                     self._undeclare.append(self._sessions[src].declare_subscriber(
@@ -115,6 +125,12 @@ class Relay:
 
     def counters(self) -> dict[str, int]:
         return self.metrics.counters()
+
+    def stats(self) -> dict:
+        """The counters, the timing series' percentiles (``up.queue_ms``) and the rates."""
+        return {"counters": self.counters(), "timings": self.metrics.summary(),
+                "rates": {d: {"kbit": r.kbit, "queue_bytes": r.queue_bytes}
+                          for d, r in self._rates.items()}}
 
     # ------------------------------------------------------------------ data
 
@@ -187,6 +203,16 @@ class RelayConfig:
         "choices": tuple(DIRECTIONS)})
     stats_period_s: float = field(default=10.0, metadata={
         "help": "seconds between log lines of the relay's counters"})
+    stats_json: pathlib.Path | None = field(default=None, metadata={
+        "help": "write the counters and the queue timings to this JSON file at exit"})
+    up_kbit: float = field(default=0.0, metadata={
+        "help": "rate of the edge -> server link in kbit/s (0: unlimited), whatever "
+                "--fault-directions says"})
+    down_kbit: float = field(default=0.0, metadata={
+        "help": "rate of the server -> edge link in kbit/s (0: unlimited)"})
+    queue_bytes: int = field(default=RateLimit.queue_bytes, metadata={
+        "help": "bytes that may wait for a rate-limited link; a message that does not fit "
+                "is dropped (counted as overflow)"})
     faults: FaultConfig = field(default_factory=FaultConfig, metadata={
         "help": "faults injected, seeded"})
 
@@ -209,8 +235,14 @@ class RelayConfig:
         for name in SIDES:
             self.side(name)
         self.faults.validate()
+        for rate in self.rates().values():
+            rate.validate()
         if not self.stats_period_s > 0:
             raise ConfigError(f"stats_period_s={self.stats_period_s} must be positive")
+
+    def rates(self) -> dict[str, RateLimit]:
+        return {d: RateLimit(kbit, self.queue_bytes)
+                for d, kbit in (("up", self.up_kbit), ("down", self.down_kbit)) if kbit}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -220,11 +252,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(cfg: RelayConfig, stop: threading.Event) -> int:
     cfg.validate()
     relay = Relay(cfg.side("edge"), cfg.side("server"), cfg.faults, cfg.robot,
-                  cfg.fault_directions)
+                  cfg.fault_directions, cfg.rates())
     with relay:
         while not stop.wait(cfg.stats_period_s):
             log.info("relay: %s", json.dumps(relay.counters(), sort_keys=True))
     log.info("relay stopped: %s", json.dumps(relay.counters(), sort_keys=True))
+    if cfg.stats_json is not None:
+        path = pathlib.Path(cfg.stats_json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(relay.stats(), indent=1, sort_keys=True) + "\n")
+        tmp.replace(path)
     return 0
 
 

@@ -119,11 +119,12 @@ def _ephemeral_ports() -> tuple[int, int]:
         return 32768, 60999  # Linux's default
 
 
-def loopback(port: int | None = None) -> str:
-    """A tcp endpoint on 127.0.0.1; without ``port``, one that is free now and lies below
-    the ephemeral range. A port the OS hands out as free (bind to 0) comes from that
-    range, so before the listener binds it an outgoing connection of another session can
-    take it as its source port ("address already in use", seen with many sessions)."""
+def loopback(port: int | None = None, host: str = "127.0.0.1") -> str:
+    """A tcp endpoint on ``host`` (an address of this host, 127.0.0.1 by default); without
+    ``port``, one that is free now and lies below the ephemeral range. A port the OS hands
+    out as free (bind to 0) comes from that range, so before the listener binds it an
+    outgoing connection of another session can take it as its source port ("address
+    already in use", seen with many sessions)."""
     if port is None:
         lo = _ephemeral_ports()[0]
         rng = random.Random()
@@ -131,16 +132,16 @@ def loopback(port: int | None = None) -> str:
             candidate = rng.randrange(10000, max(10001, lo))
             with socket.socket() as s:
                 try:
-                    s.bind(("127.0.0.1", candidate))
+                    s.bind((host, candidate))
                 except OSError:
                     continue
             port = candidate
             break
         else:  # every draw taken: fall back to what the OS picks
             with socket.socket() as s:
-                s.bind(("127.0.0.1", 0))
+                s.bind((host, 0))
                 port = s.getsockname()[1]
-    return f"tcp/127.0.0.1:{port}"
+    return f"tcp/{host}:{port}"
 
 
 # The transmit-queue settings of deploy/zenoh/peer.json5 (tests keep the two equal), the
