@@ -68,13 +68,32 @@ def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str,
             "max_steps": args.max_steps}
 
 
+QUICK_CODECS = ("none", "jpeg:quality=20", "h264:crf=46", "sparc:weights=sparc-temporal-q3")
+QUICK_EPISODES = 3
+DEFAULT_OUT = pathlib.Path("results/sweep")
+
+
+def apply_quick(args: argparse.Namespace) -> None:
+    """``--quick``: one task, a few episodes, a default codec list and a scratch out."""
+    if not args.quick:
+        return
+    args.task, args.episodes = "lift", QUICK_EPISODES
+    args.codec = args.codec or list(QUICK_CODECS)
+    if args.out == DEFAULT_OUT:
+        args.out = pathlib.Path("runs/sweep_quick")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_protocol_arguments(parser, episodes=30, workers=2)
     parser.add_argument("--codec", action="append", default=[], metavar="NAME[:K=V,...]",
                         help="a codec setting, repeatable (none = frames untouched; "
                              "learned models by weights=PATH)")
-    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("results/sweep"),
+    parser.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT,
                         help="one JSON per cell here, plus sweep.json/.csv/.png")
+    parser.add_argument("--quick", action="store_true",
+                        help=f"a few minutes' check of the whole path: Lift, {QUICK_EPISODES} "
+                             "episodes per codec, codecs " + " ".join(QUICK_CODECS)
+                             + " unless --codec is given, out runs/sweep_quick unless --out is")
     parser.add_argument("--gather-only", action="store_true",
                         help="measure nothing: gather the cells already in --out into "
                              "sweep.json/.csv/.png, whatever they were measured with (cells "
@@ -145,6 +164,7 @@ def plot(rows: list[dict[str, Any]], path: pathlib.Path) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    apply_quick(args)
     if not args.codec:
         raise EvalError("give at least one --codec (e.g. --codec none --codec h264:crf=46)")
     tasks = _tasks(args.task)

@@ -70,3 +70,43 @@ def test_a_protocol_the_policy_cannot_run_is_an_error_line(tmp_path, capsys):
                  "--out", str(tmp_path)]) == 2
     assert "--delay 12 must be in [0, --execute 8]" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())  # nothing measured, nothing written
+
+
+def test_quick_fills_in_a_small_sweep_and_keeps_what_was_given():
+    import argparse
+    import pathlib
+
+    from sim_client.sweep import QUICK_CODECS, add_arguments, apply_quick
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--quick"])
+    apply_quick(args)
+    assert (args.task, args.episodes, args.out) == ("lift", 3, pathlib.Path("runs/sweep_quick"))
+    assert args.codec == list(QUICK_CODECS)
+    args = parser.parse_args(["--quick", "--codec", "jpeg:quality=5", "--out", "x"])
+    apply_quick(args)
+    assert args.codec == ["jpeg:quality=5"] and args.out == pathlib.Path("x")
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@pytest.mark.timeout(900)
+def test_the_quick_sweep_runs_end_to_end_within_ten_minutes(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    from sim_client.sweep import QUICK_CODECS
+
+    t0 = time.monotonic()
+    res = subprocess.run([sys.executable, "-m", "sparc_stream.cli", "bench", "sweep", "--quick",
+                          "--workers", "2", "--out", str(tmp_path)], capture_output=True,
+                         text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert time.monotonic() - t0 < 600
+    summary = json.loads((tmp_path / "sweep.json").read_text())
+    assert {r["codec"] for r in summary["rows"]} == set(QUICK_CODECS)
+    assert all(r["episodes"] == 3 and r["task"] == "lift" for r in summary["rows"])
+    assert summary["episodes_per_minute"] > 0
+    assert (tmp_path / "sweep.png").stat().st_size > 0
