@@ -43,6 +43,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "relay": ("sparc_stream.relay", "fault-injecting relay between the edge's and the server's "
               "Zenoh sessions (drop, duplicate, reorder, delay, corrupt)"),
     "router": ("sparc_stream.router", "a Zenoh router (where no zenohd binary is installed)"),
+    "deploy certs": ("sparc_stream.deploy", "a deployment's CA and certificates, and the router's "
+                     "access control, for the daemons' --tls-dir"),
 }
 
 

@@ -18,7 +18,7 @@ import socket
 from dataclasses import dataclass, field
 from typing import Any
 
-from sparc_stream import keys, wire
+from sparc_stream import deploy, keys, wire
 from sparc_stream.config import ConfigError
 from sparc_stream.session import ZenohConfig
 from sparc_stream.types import CAMERAS
@@ -56,7 +56,7 @@ def _size(what: str) -> Any:
     return _opt(128, f"image {what} in pixels of every camera stream")
 
 
-def _check_common(cfg: Any) -> None:
+def _check_common(cfg: Any, role: str) -> None:
     try:
         keys.check_name(cfg.robot, "robot")
         for cam in cfg.cameras:
@@ -70,6 +70,8 @@ def _check_common(cfg: Any) -> None:
         raise ConfigError(f"cameras: {dupes} listed more than once")
     _positive("telemetry_period_s", cfg.telemetry_period_s)
     cfg.zenoh.validate()
+    if cfg.zenoh.tls_dir is not None:  # --tls-dir: this daemon's own credentials
+        deploy.check_daemon_identity(cfg.zenoh.tls_dir, role, cfg.robot)
 
 
 def _check_size(cfg: Any) -> None:
@@ -133,7 +135,7 @@ class EdgeConfig:
     zenoh: ZenohConfig = _zenoh()
 
     def validate(self) -> None:
-        _check_common(self)
+        _check_common(self, "edge")
         _check_size(self)
         _check_codec(self)
         _choice("source", self.source, SOURCES)
@@ -190,7 +192,7 @@ class ServerConfig:
     zenoh: ZenohConfig = _zenoh()
 
     def validate(self) -> None:
-        _check_common(self)
+        _check_common(self, "server")
         _check_codec(self)
         _positive("max_obs_age_s", self.max_obs_age_s)
         _positive("refresh_interval_s", self.refresh_interval_s)
@@ -270,7 +272,7 @@ class SimConfig:
     zenoh: ZenohConfig = _zenoh()
 
     def validate(self) -> None:
-        _check_common(self)
+        _check_common(self, "robot")
         _check_size(self)
         if not self.task.isidentifier():
             raise ConfigError(f"task={self.task!r} is not a task name")

@@ -2,7 +2,10 @@
 
 * :class:`ZenohConfig` holds the common flags of zenoh-python's examples
   (``--mode``, ``--connect``, ``--listen``) plus ``--zenoh-config FILE`` for
-  what flags cannot say (TLS certificates, access control, router tuning).
+  what flags cannot say (TLS certificates, access control, router tuning), and
+  ``--tls-dir DIR``, one identity's folder of ``sparc deploy certs``: mutual TLS with
+  its certificate and, for a router, the deployment's access control
+  (:mod:`sparc_stream.deploy`, docs/DEPLOY.md).
   Multicast scouting is off unless asked for: on a shared network a peer would
   otherwise join whatever SPARC session answers first.
 * :data:`TOPICS` is the one table from a topic kind to the message it carries
@@ -29,7 +32,7 @@ from typing import Any
 
 import zenoh
 
-from sparc_stream import keys, wire
+from sparc_stream import deploy, keys, wire
 from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_from_args
 from sparc_stream.runtime import unexpected
 from sparc_stream.telemetry import Metrics
@@ -71,6 +74,10 @@ class ZenohConfig:
     scouting_delay_ms: int | None = field(default=None, metadata={
         "help": "in peer mode, how long opening a session waits to discover peers "
                 "(unset: the file's value, else Zenoh's default, 500 ms)"})
+    tls_dir: pathlib.Path | None = field(default=None, metadata={
+        "help": "one identity's folder made by `sparc deploy certs` (ca.pem, cert.pem, "
+                "key.pem): mutual TLS with its certificate, a router's also with the "
+                "deployment's access control; the mode defaults to router or client"})
 
     def validate(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -83,13 +90,32 @@ class ZenohConfig:
             raise ConfigError(f"scouting_delay_ms={self.scouting_delay_ms} is negative")
         if self.zenoh_config is not None and not pathlib.Path(self.zenoh_config).is_file():
             raise ConfigError(f"zenoh config file {self.zenoh_config} does not exist")
+        if self.tls_dir is not None:
+            self._check_tls()
+
+    def _check_tls(self) -> None:
+        role = deploy.load_identity(self.tls_dir).role
+        if self.mode is not None and (self.mode == "router") != (role == "router"):
+            raise ConfigError(f"tls_dir {self.tls_dir} holds {role} credentials, which "
+                              f"do not go with mode {self.mode}")
+        if role == "router":
+            plain = [ep for ep in self.listen if not ep.startswith("tls/")]
+            if plain:
+                raise ConfigError(f"a router with tls_dir listens on tls/ endpoints only "
+                                  f"(its access control names certificates), not {plain}")
+
+    def default_mode(self) -> str:
+        """The mode when neither the flags nor a file set one."""
+        if self.tls_dir is None:
+            return "peer"
+        return "router" if deploy.load_identity(self.tls_dir).role == "router" else "client"
 
     def overrides(self) -> dict[str, Any]:
         """The Zenoh config keys these options set, as JSON-able values."""
         out: dict[str, Any] = {"scouting/multicast/enabled": self.multicast_scouting,
                                "transport/shared_memory/enabled": self.shared_memory}
         if self.mode is not None or self.zenoh_config is None:
-            out["mode"] = self.mode or "peer"
+            out["mode"] = self.mode or self.default_mode()
         if self.connect or self.zenoh_config is None:
             out["connect/endpoints"] = list(self.connect)
         if self.listen or self.zenoh_config is None:
@@ -159,7 +185,8 @@ def build_config(cfg: ZenohConfig) -> zenoh.Config:
     try:
         zcfg = (zenoh.Config.from_file(str(cfg.zenoh_config)) if cfg.zenoh_config is not None
                 else zenoh.Config.from_json5(json.dumps({"transport": TRANSPORT})))
-        for key, value in cfg.overrides().items():
+        profile = deploy.zenoh_overrides(cfg.tls_dir) if cfg.tls_dir is not None else {}
+        for key, value in (profile | cfg.overrides()).items():
             zcfg.insert_json5(key, json.dumps(value))
     except zenoh.ZError as e:
         raise ConfigError(f"bad zenoh configuration: {e}") from e
