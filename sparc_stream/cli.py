@@ -23,6 +23,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                     "(resumable cells, parallel episodes)"),
     "bench link": ("sparc_stream.link_bench", "the real daemons over an emulated constrained "
                    "uplink: success, latency, stalls, bytes and drops per codec and link"),
+    "bench soak": ("sparc_stream.soak", "the daemons streaming for minutes through a faulty "
+                   "relay: RSS slope, throughput, refreshes, drops, latency, exits"),
     "train codec": ("server.codec_train_cli", "train the learned codec"),
     "train policy": ("server.train_cli", "train the default flow-matching policy"),
     "record": ("sim_client.record", "record scripted-expert demonstrations to robomimic HDF5"),

@@ -27,6 +27,7 @@ import pathlib
 import signal
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import yaml
@@ -242,15 +243,20 @@ def raise_interrupt(signum, frame):
 
 
 def supervise(args, group: Group, observer_cfg: ZenohConfig, workdir: pathlib.Path,
-              settle_s: float = 0.0):
+              settle_s: float = 0.0, watch: Callable[[Group, Any], None] | None = None):
     """Run the children until the sim is done (then ``settle_s`` more, for the others' last
-    telemetry); stop them all, whatever happens. The observer."""
+    telemetry); stop them all, whatever happens. The observer.
+
+    ``watch(group, observer)``, if given, runs instead of the wait for the sim, from the
+    children's start to when it returns (`sparc bench soak` samples them, then ends the
+    sim itself)."""
     with open_session(observer_cfg) as zs:
         observer = demo_capture.Observer(zs, ROBOT, capture=args.rerun is not None)
         try:
             group.start()
-            code = _wait_for_sim(group, workdir / "sim.log", args.timeout)
-            if code != 0:
+            if watch is not None:
+                watch(group, observer)
+            elif _wait_for_sim(group, workdir / "sim.log", args.timeout) != 0:
                 raise next(c for c in group.children if c.name == "sim").failure()
             if settle_s > 0:
                 time.sleep(settle_s)

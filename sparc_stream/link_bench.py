@@ -187,19 +187,24 @@ def family(spec: str) -> str:
 # ------------------------------------------------------------------ one cell
 
 
-def _relay_argv(cell: Cell, args, eps: dict[str, str], zconf: pathlib.Path,
-                workdir: pathlib.Path, shaped_here: bool) -> list[str]:
-    argv = [*demo.BASE_ARGV, "relay", "--robot", demo.ROBOT,
+def relay_argv(eps: dict[str, str], zconf: pathlib.Path, workdir: pathlib.Path, seed: int,
+               stats_period_s: float = 5.0) -> list[str]:
+    """The relay between the robot side (``eps["relay"]``, connected to the observer) and
+    the server side (``eps["relay_server"]``), faultless; its stats in ``relay.json``."""
+    return [*demo.BASE_ARGV, "relay", "--robot", demo.ROBOT,
             "--edge-listen", eps["relay"], "--edge-connect", eps["observer"],
             "--server-listen", eps["relay_server"],
             "--edge-zenoh-config", str(zconf), "--server-zenoh-config", str(zconf),
-            "--stats-json", str(workdir / "relay.json"), "--stats-period-s", "5",
-            "--seed", str(args.seed)]
+            "--stats-json", str(workdir / "relay.json"), "--stats-period-s", f"{stats_period_s:g}",
+            "--seed", str(seed)]
+
+
+def _cell_link_argv(cell: Cell, args, shaped_here: bool) -> list[str]:
     if cell.bandwidth_mbit is None:
-        return argv
-    argv += ["--drop", f"{cell.loss_pct / 100:g}", "--delay-ms", f"{cell.delay_ms:g}",
-             "--jitter-ms", f"{args.jitter_ms:g}",
-             "--queue-bytes", str(queue_bytes(cell.bandwidth_mbit, args.queue_ms))]
+        return []
+    argv = ["--drop", f"{cell.loss_pct / 100:g}", "--delay-ms", f"{cell.delay_ms:g}",
+            "--jitter-ms", f"{args.jitter_ms:g}",
+            "--queue-bytes", str(queue_bytes(cell.bandwidth_mbit, args.queue_ms))]
     if shaped_here:
         argv += ["--up-kbit", f"{cell.bandwidth_mbit * 1e3:g}",
                  "--down-kbit", f"{args.down_mbit * 1e3:g}"]
@@ -210,16 +215,46 @@ def queue_bytes(mbit: float, queue_ms: float) -> int:
     return max(1, int(mbit * 1e6 / 8 * queue_ms / 1e3))
 
 
-def _namespace(args, cell: Cell, codec: str, weights: str) -> argparse.Namespace:
-    """The options `sparc demo`'s helpers read, for this cell."""
+def daemon_namespace(args, run_mode: str, codec: str, weights: str) -> argparse.Namespace:
+    """The options `sparc demo`'s helpers read: ``args``' episodes, daemons and timeouts."""
     timeout = args.timeout or args.startup_timeout + 60.0 * args.episodes
     return argparse.Namespace(
-        task=args.task, episodes=args.episodes, seed=args.seed, run_mode=cell.run_mode,
+        task=args.task, episodes=args.episodes, seed=args.seed, run_mode=run_mode,
         control_freq=args.control_freq, aggregation=args.aggregation, extra_latency_ms=0.0,
         extra_jitter_ms=0.0, committed=args.committed, codec=codec, codec_weights=weights,
         policy_path=args.policy_path, image_size=args.image_size, threads=args.threads,
         rerun=None, startup_timeout=args.startup_timeout, timeout=timeout,
         stop_timeout=args.stop_timeout)
+
+
+def relayed_group(ns: argparse.Namespace, workdir: pathlib.Path, edge_opts: dict,
+                  server_opts: dict, relay_args: list[str], stats_period_s: float = 5.0,
+                  link: netns.TbfLink | None = None) -> tuple[Group, ZenohConfig]:
+    """The relay, the server, the edge and the sim of ``ns`` (not started), the robot side
+    and the server meeting only through the relay (``relay_args``: its faults and rates);
+    and the observer's Zenoh options (the robot side). With ``link`` the server runs in
+    its network namespace, behind the veth pair."""
+    zconf = demo.write_zenoh_config(workdir)
+    eps = {role: loopback() for role in ("edge", "sim", "observer", "relay")}
+    if link is not None:
+        eps["relay_server"] = loopback(host=link.host_ip)
+        eps["server"] = f"tcp/{link.ns_ip}:{SERVER_PORT_IN_NS}"
+    else:
+        eps["relay_server"], eps["server"] = loopback(), loopback()
+    links = {"server": [eps["relay_server"]], "edge": [eps["observer"], eps["relay"]],
+             "sim": [eps["observer"], eps["relay"], eps["edge"]]}
+    argvs = demo.child_argvs(ns, eps, workdir, zconf, edge_opts, server_opts, links)
+    argvs["relay"] = [*relay_argv(eps, zconf, workdir, ns.seed, stats_period_s), *relay_args]
+    if link is not None:
+        # Zenoh would hand large messages over in shared memory (both ends are on this
+        # host) and bypass the veth pair: the server takes them by the network alone.
+        argvs["server"] = link.wrap([*argvs["server"], "--no-shared-memory"])
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    group = Group(Child(name, argvs[name], workdir / f"{name}.log", env)
+                  for name in ("relay", "server", "edge", "sim"))
+    observer_cfg = ZenohConfig(mode="peer", listen=(eps["observer"],), zenoh_config=zconf,
+                               gossip_scouting=False, scouting_delay_ms=0)
+    return group, observer_cfg
 
 
 def measure(args, cell: Cell) -> dict[str, Any]:
@@ -230,32 +265,15 @@ def measure(args, cell: Cell) -> dict[str, Any]:
     workdir.mkdir(parents=True, exist_ok=True)
     for stale in ("sim.json", "relay.json"):
         (workdir / stale).unlink(missing_ok=True)
-    ns = _namespace(args, cell, codec, weights)
+    ns = daemon_namespace(args, cell.run_mode, codec, weights)
     tbf = args.shaper == "tbf" and cell.bandwidth_mbit is not None
     t0 = time.perf_counter()
     with (netns.TbfLink(cell.bandwidth_mbit * 1e3,
                         queue_bytes(cell.bandwidth_mbit, args.queue_ms), args.down_mbit * 1e3)
           if tbf else contextlib.nullcontext()) as link:
-        zconf = demo.write_zenoh_config(workdir)
-        eps = {role: loopback() for role in ("edge", "sim", "observer", "relay")}
-        if link is not None:
-            eps["relay_server"] = loopback(host=link.host_ip)
-            eps["server"] = f"tcp/{link.ns_ip}:{SERVER_PORT_IN_NS}"
-        else:
-            eps["relay_server"], eps["server"] = loopback(), loopback()
-        links = {"server": [eps["relay_server"]], "edge": [eps["observer"], eps["relay"]],
-                 "sim": [eps["observer"], eps["relay"], eps["edge"]]}
-        argvs = demo.child_argvs(ns, eps, workdir, zconf, edge_opts, server_opts, links)
-        argvs["relay"] = _relay_argv(cell, args, eps, zconf, workdir, shaped_here=not tbf)
-        if link is not None:
-            # Zenoh would hand large messages over in shared memory (both ends are on this
-            # host) and bypass the veth pair: the server takes them by the network alone.
-            argvs["server"] = link.wrap([*argvs["server"], "--no-shared-memory"])
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        group = Group(Child(name, argvs[name], workdir / f"{name}.log", env)
-                      for name in ("relay", "server", "edge", "sim"))
-        observer_cfg = ZenohConfig(mode="peer", listen=(eps["observer"],), zenoh_config=zconf,
-                                   gossip_scouting=False, scouting_delay_ms=0)
+        group, observer_cfg = relayed_group(ns, workdir, edge_opts, server_opts,
+                                            _cell_link_argv(cell, args, shaped_here=not tbf),
+                                            link=link)
         # A little longer than the daemons' telemetry period: their last counters arrive.
         observer = demo.supervise(ns, group, observer_cfg, workdir, settle_s=1.5)
         tbf_stats = link.stats() if link is not None else None
@@ -271,7 +289,7 @@ def measure(args, cell: Cell) -> dict[str, Any]:
 # ------------------------------------------------------------------ figures of a cell
 
 
-def _of(telemetry: dict[str, dict], role: str) -> dict[str, int]:
+def counters_of(telemetry: dict[str, dict], role: str) -> dict[str, int]:
     """The last counters of the daemon ``role`` (server sources carry a host suffix)."""
     for source, t in telemetry.items():
         if source.split(":")[0] == role:
@@ -279,7 +297,7 @@ def _of(telemetry: dict[str, dict], role: str) -> dict[str, int]:
     return {}
 
 
-def _sum(counters: dict[str, int], prefix: str) -> int:
+def sum_of(counters: dict[str, int], prefix: str) -> int:
     return sum(v for k, v in counters.items() if k.startswith(prefix))
 
 
@@ -304,7 +322,7 @@ def cell_record(cell: Cell, args, sim: dict, relay: dict, telemetry: dict, codec
     counters, timings = relay["counters"], relay["timings"]
     up = link_direction(counters, timings, "up", seconds)
     down = link_direction(counters, timings, "down", seconds)
-    edge, server = _of(telemetry, "edge"), _of(telemetry, "server")
+    edge, server = counters_of(telemetry, "edge"), counters_of(telemetry, "server")
     sent, received = edge.get("sent.frame", 0), server.get("received.frame", 0)
     frames = {"sent_by_edge": sent, "on_link": up["messages"].get("frame", 0),
               "received_by_server": received,
@@ -313,8 +331,8 @@ def cell_record(cell: Cell, args, sim: dict, relay: dict, telemetry: dict, codec
               # In tbf mode the kernel's queue and Zenoh's drop policy lose them unseen:
               # what the edge sent and the server never received, whoever lost it.
               "dropped_on_link": max(0, sent - received),
-              "dropped_by_edge": _sum(edge, "dropped."),
-              "dropped_by_server": _sum(server, "dropped."),
+              "dropped_by_edge": sum_of(edge, "dropped."),
+              "dropped_by_server": sum_of(server, "dropped."),
               "observations_complete": server.get("observations_complete", 0)}
     frames["dropped"] = (frames["dropped_on_link"] + frames["dropped_by_edge"]
                          + frames["dropped_by_server"])

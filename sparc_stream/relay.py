@@ -22,7 +22,8 @@ that drops, duplicates, reorders, delays and corrupts them at the seeded rates o
 uplink: a stream that does not fit queues, then loses messages at the bound).
 What it did is counted per kind (``up.dropped.frame``, ``up.overflow.frame``,
 ``up.bytes.frame``, ``down.forwarded.actions``, ...), logged every
-``--stats-period-s`` and at exit, and with ``--stats-json`` written to a file at exit.
+``--stats-period-s`` and at exit, and with ``--stats-json`` written to a file as often
+(so a run can be watched; the last write is at exit).
 """
 
 from __future__ import annotations
@@ -204,7 +205,8 @@ class RelayConfig:
     stats_period_s: float = field(default=10.0, metadata={
         "help": "seconds between log lines of the relay's counters"})
     stats_json: pathlib.Path | None = field(default=None, metadata={
-        "help": "write the counters and the queue timings to this JSON file at exit"})
+        "help": "write the counters and the queue timings to this JSON file every "
+                "--stats-period-s and at exit"})
     up_kbit: float = field(default=0.0, metadata={
         "help": "rate of the edge -> server link in kbit/s (0: unlimited), whatever "
                 "--fault-directions says"})
@@ -256,14 +258,21 @@ def main(cfg: RelayConfig, stop: threading.Event) -> int:
     with relay:
         while not stop.wait(cfg.stats_period_s):
             log.info("relay: %s", json.dumps(relay.counters(), sort_keys=True))
+            _write_stats(cfg.stats_json, relay)
     log.info("relay stopped: %s", json.dumps(relay.counters(), sort_keys=True))
-    if cfg.stats_json is not None:
-        path = pathlib.Path(cfg.stats_json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(relay.stats(), indent=1, sort_keys=True) + "\n")
-        tmp.replace(path)
+    _write_stats(cfg.stats_json, relay)
     return 0
+
+
+def _write_stats(path: pathlib.Path | None, relay: Relay) -> None:
+    """The stats to ``path`` (if any) in one replace: a reader never sees half a file."""
+    if path is None:
+        return
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(relay.stats(), indent=1, sort_keys=True) + "\n")
+    tmp.replace(path)
 
 
 def run(args) -> int:
