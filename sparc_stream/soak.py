@@ -535,7 +535,9 @@ def by_reason(counted: dict[str, int], cameras: list[str]) -> dict[str, int]:
 
 def format_summary(report: dict[str, Any]) -> str:
     s, c = report["summary"], report["counts"]
-    lines = [f"sparc bench soak: {s['streamed_s']:.0f} s streamed ({s['streaming_samples']} "
+    start, end = report.get("stream_start_s"), report.get("stream_end_s")
+    streamed = end - start if start is not None and end is not None else s["streamed_s"]
+    lines = [f"sparc bench soak: {streamed:.0f} s streamed ({s['streaming_samples']} "
              f"samples every {report['sample_s']:g} s), {report['task']}, codec "
              f"{report['codec']}, faults {report['faults']['summary']}", "",
              f"  {'process':<8}{'RSS first':>10}{'last':>8}{'max':>8}"
