@@ -13,7 +13,8 @@ def test_bench_writes_rows_that_follow_the_mask(tmp_path, capsys):
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     out, png = tmp_path / "bench.json", tmp_path / "bench.png"
-    args = parser.parse_args(["--sizes", "128", "--ratios", "0", "0.5", "--repeats", "2",
+    args = parser.parse_args(["--model", "sparc-q3", "--sizes", "128", "--ratios", "0", "0.5",
+                              "--repeats", "2",
                               "--warmup", "0", "--threads", "1", "--json", str(out),
                               "--plot", str(png)])
     assert run(args) == 0

@@ -78,8 +78,8 @@ def assert_traced(report: Report, text: str, root: pathlib.Path) -> int:
             figures = table.figures(i)
             for fig in figures:
                 traced(root, fig)
-            labels = sorted({f.text for f in figures if isinstance(f.value, str)},
-                            key=len, reverse=True)
+            labels = sorted({f.text for f in figures if isinstance(f.value, str) and f.text},
+                            key=len, reverse=True)  # an empty label would split every cell
             numbers = {f.text for f in figures if not isinstance(f.value, str)}
             for cell in cells:
                 for label in labels:  # names from the files (h264:crf=46) are not figures

@@ -1,6 +1,6 @@
 """`sparc bench link` without running a cell: the grid, codec specs, bad options, resuming,
 gathering and the thinnest-uplink verdict (the cells themselves: the slow test in
-tests/integration/test_link_bench.py)."""
+tests/integration/test_link_bench_e2e.py)."""
 
 from __future__ import annotations
 

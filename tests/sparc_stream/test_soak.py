@@ -1,6 +1,6 @@
 """`sparc bench soak` without daemons: the fault spec, the RSS slopes, throughput, latency and
 stall figures of a run's samples, the counts and the printed summary (the soak itself: the
-slow test in tests/integration/test_soak.py)."""
+slow test in tests/integration/test_soak_e2e.py)."""
 
 from __future__ import annotations
 
