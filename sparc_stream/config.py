@@ -71,7 +71,11 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser | argparse._Argument
         tp = _optional_inner(tp) or tp
         origin = typing.get_origin(tp)
         kwargs: dict[str, Any] = {"dest": _prefix + f.name, "default": None}
-        if tp is bool:
+        if tp is bool and f.name.startswith("no_"):
+            # BooleanOptionalAction would read "--no-memory" as memory=False, i.e. no_memory
+            # False: the flag that names the field must set it.
+            kwargs.update(action="store_const", const=True)
+        elif tp is bool:
             kwargs["action"] = argparse.BooleanOptionalAction
         elif origin in (list, tuple):
             (inner, *_) = typing.get_args(tp) or (str,)

@@ -182,6 +182,24 @@ def test_the_command_refuses_flags_its_stage_does_not_take(capsys):
     assert "--val-data" in capsys.readouterr().err
 
 
+def test_the_ablation_switches_switch_their_ablation_on():
+    """`--no-memory` once parsed as memory=False, i.e. no_memory False: the ablation ran
+    as the plain model (BooleanOptionalAction reads a leading --no- as negation)."""
+    import argparse
+
+    from server.codec_train_cli import _stage_config, add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    on = _stage_config(SparcTrainConfig, parser.parse_args(
+        ["--stage", "joint", "--data", "x", "--no-memory", "--no-state"]), "joint")
+    off = _stage_config(SparcTrainConfig, parser.parse_args(
+        ["--stage", "joint", "--data", "x", "--resume"]), "joint")
+    assert (on.no_memory, on.no_state, off.no_memory, off.no_state) == (True, True, False,
+                                                                         False)
+    assert off.resume is True
+
+
 def test_distillation_targets_are_the_policys_view_of_the_raw_frames(setup):
     from server.policy import load_policy
     from sparc_stream.dataset import iter_demos
