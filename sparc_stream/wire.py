@@ -143,6 +143,10 @@ def _check(where: str, tp: Any, v: Any) -> Any:
     elif tp is float:
         ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
         v = float(v) if ok else v
+        if ok and not math.isfinite(v):
+            # No field carries NaN or infinity; one would poison every statistic it enters
+            # (and NaN != NaN: a message holding one is not even equal to itself).
+            raise FieldError(f"{where}: {v} is not a finite number")
     elif tp is str:
         ok = isinstance(v, str)
         if ok and len(v) > MAX_STR:

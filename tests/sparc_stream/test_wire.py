@@ -481,3 +481,16 @@ def test_reasons_are_distinct_tags():
                wire.UnknownMessageType, wire.WrongMessageType, wire.FieldError, wire.ShapeError]
     assert len({c.reason for c in classes}) == len(classes)
     assert all(issubclass(c, wire.WireError) for c in classes)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")])
+def test_a_non_finite_float_is_a_field_error(bad):
+    """Found by the fuzzer: a NaN timing decoded into a Telemetry that was not even equal
+    to itself; no field carries NaN or infinity."""
+    body = {"v": wire.PROTOCOL_VERSION, "t": "telemetry", "source": "edge:r0", "counters": {},
+            "timings": {"encode_ms.p50": bad}, "ts": 0.0}
+    with pytest.raises(wire.FieldError, match="not a finite number"):
+        wire.unpack(msgpack.packb(body), expect=wire.Telemetry)
+    body["timings"], body["ts"] = {}, bad
+    with pytest.raises(wire.FieldError, match="not a finite number"):
+        wire.unpack(msgpack.packb(body), expect=wire.Telemetry)
