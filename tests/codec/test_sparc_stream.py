@@ -2,12 +2,10 @@
 
 import dataclasses
 import json
-import subprocess
-import sys
-import textwrap
 
 import numpy as np
 import pytest
+from other_process import decode_elsewhere
 
 from codec.api import (
     CorruptPayload,
@@ -60,32 +58,13 @@ def test_256_images_work(sparc_model):
 
 def test_decoding_in_another_process_with_other_thread_count_is_identical(sparc_model, tmp_path):
     enc = SparcEncoder(sparc_model, mask_ratio=0.3)
-    imgs = [synthetic_frame(128, 128, t=s) for s in range(2)]
-    frames = [enc.encode(im, STATE) for im in imgs]
+    frames = [enc.encode(synthetic_frame(128, 128, t=s), STATE) for s in range(2)]
     expected = SparcDecoder(sparc_model, mask_ratio=0.3)
     pixels = [expected.decode(f, STATE) for f in frames]
-    for i, f in enumerate(frames):
-        (tmp_path / f"{i}.bin").write_bytes(pack(f))
-    script = textwrap.dedent(f"""
-        import numpy as np, torch, pathlib
-        torch.set_num_threads({1 if __import__("torch").get_num_threads() > 1 else 3})
-        from codec.learned import SparcDecoder
-        from codec.zoo import initial_model
-        from sparc_stream.wire import Frame, unpack
-        dec = SparcDecoder(initial_model("sparc"), mask_ratio=0.3)
-        state = np.linspace(-1, 1, 9).astype(np.float32)
-        for i in range(2):
-            f = unpack(pathlib.Path(r"{tmp_path}/{{}}.bin".format(i)).read_bytes(), expect=Frame)
-            np.save(r"{tmp_path}/out{{}}.npy".format(i), dec.decode(f, state))
-        print(torch.get_num_threads())
-    """)
-    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                         timeout=120)
-    assert res.returncode == 0, res.stderr
-    import torch
-    assert int(res.stdout.split()[-1]) != torch.get_num_threads()
-    for i, p in enumerate(pixels):
-        assert np.array_equal(np.load(tmp_path / f"out{i}.npy"), p)
+    model_code = "from codec.zoo import initial_model\nmodel = initial_model('sparc')\n"
+    for theirs, ours in zip(decode_elsewhere(frames, tmp_path, model_code, 0.3), pixels,
+                            strict=True):
+        assert np.array_equal(theirs, ours)
 
 
 def test_corrupt_decoder_memory_is_detected(sparc_model):

@@ -1,19 +1,16 @@
 """The temporal prior in the stream: same images as its base model, exact across
 processes, its context covered by the coding-state checksum, refresh after a loss."""
 
-import subprocess
-import sys
-import textwrap
 
 import numpy as np
 import pytest
-import torch
+from other_process import decode_elsewhere
 
 from codec.api import CorruptPayload, StateMismatch, StreamGap
 from codec.baselines.synthetic import synthetic_frame
 from codec.learned import SparcDecoder, SparcEncoder
 from codec.zoo import _finish, initial_model
-from sparc_stream.wire import Frame, pack
+from sparc_stream.wire import Frame
 
 STATE = np.linspace(-1, 1, 9).astype(np.float32)
 
@@ -60,28 +57,11 @@ def test_decoding_in_another_process_with_other_thread_count_is_identical(tempor
     frames = [enc.encode(im, STATE) for im in _frames(3)]
     expected = SparcDecoder(temporal_model, mask_ratio=0.3)
     pixels = [expected.decode(f, STATE) for f in frames]
-    for i, f in enumerate(frames):
-        (tmp_path / f"{i}.bin").write_bytes(pack(f))
-    threads = 1 if torch.get_num_threads() > 1 else 3
-    script = PERTURB + textwrap.dedent(f"""
-        import numpy as np, torch, pathlib
-        torch.set_num_threads({threads})
-        from codec.learned import SparcDecoder
-        from codec.zoo import initial_model
-        from sparc_stream.wire import Frame, unpack
-        dec = SparcDecoder(perturbed(initial_model("sparc-temporal")), mask_ratio=0.3)
-        state = np.linspace(-1, 1, 9).astype(np.float32)
-        for i in range(3):
-            f = unpack(pathlib.Path(r"{tmp_path}/{{}}.bin".format(i)).read_bytes(), expect=Frame)
-            np.save(r"{tmp_path}/out{{}}.npy".format(i), dec.decode(f, state))
-        print(torch.get_num_threads())
-    """)
-    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                         timeout=120)
-    assert res.returncode == 0, res.stderr
-    assert int(res.stdout.split()[-1]) == threads
-    for i, p in enumerate(pixels):
-        assert np.array_equal(np.load(tmp_path / f"out{i}.npy"), p)
+    model_code = PERTURB + ("from codec.zoo import initial_model\n"
+                            "model = perturbed(initial_model('sparc-temporal'))\n")
+    for theirs, ours in zip(decode_elsewhere(frames, tmp_path, model_code, 0.3), pixels,
+                            strict=True):
+        assert np.array_equal(theirs, ours)
 
 
 @pytest.mark.parametrize("part", ["y_hat", "mask", "z_symbols"])
