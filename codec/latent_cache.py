@@ -177,35 +177,44 @@ def teacher_features(cache: LatentCache, features, key: str, directory: pathlib.
     out = torch.cat(parts)
     if len(out) != len(cache):
         raise ValueError(f"{len(out)} rows of features for a cache of {len(cache)} rows")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    save_file({"features": out.contiguous()}, str(tmp))
-    os.replace(tmp, path)
+    write_tensors(path, {"features": out})
     return out
 
 
 _ARRAYS = ("row_step", "state", "actions", "episode", "episode_start", "episode_end")
 
 
-def save(cache: LatentCache, path: pathlib.Path) -> None:
+def write_tensors(path: pathlib.Path, tensors: dict[str, torch.Tensor],
+                  meta: dict | None = None) -> None:
+    """Write a cache file whole or not at all (a temporary beside it, then a rename),
+    with ``meta`` as JSON in the safetensors header."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp),
+              metadata=None if meta is None else {"meta": json.dumps(meta)})
+    os.replace(tmp, path)
+
+
+def read_meta(path: pathlib.Path) -> dict:
+    """The JSON ``meta`` that :func:`write_tensors` put in a file's header."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return json.loads((f.metadata() or {}).get("meta", "{}"))
+
+
+def save(cache: LatentCache, path: pathlib.Path) -> None:
     tensors = {"y_hat": cache.y_hat, "u": cache.u, "bits": cache.bits, "z_bits": cache.z_bits}
     tensors.update({k: torch.from_numpy(np.ascontiguousarray(getattr(cache, k)))
                     for k in _ARRAYS})
     meta = {**cache.meta, "instructions": cache.instructions, "tasks": cache.tasks,
             "image_size": cache.image_size}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp),
-              metadata={"meta": json.dumps(meta)})
-    os.replace(tmp, path)
+    write_tensors(path, tensors, meta)
 
 
 def load(path: pathlib.Path) -> LatentCache:
-    from safetensors import safe_open
-
-    with safe_open(str(path), framework="pt") as f:
-        meta = json.loads(f.metadata()["meta"])
+    meta = read_meta(path)
     if meta.get("format") != CACHE_FORMAT:
         raise ValueError(f"{path}: not a {CACHE_FORMAT} file")
     t = load_file(str(path))

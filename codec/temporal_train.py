@@ -12,19 +12,17 @@ kept symbols given frame t - spacing: the decoded images do not change.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
-import os
 import pathlib
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from tqdm import tqdm
 
-from codec.latent_cache import source_key
+from codec.latent_cache import read_meta, source_key, write_tensors
 from codec.selector import hard_mask
 from codec.sparc import SPARC
 from codec.temporal import TemporalPrior
@@ -166,21 +164,15 @@ def cached(base: LoadedModel, points: dict[str, LoadedModel], paths: list[str], 
     key = source_key(paths, stride, f"{spacing};{','.join(hashes)}", CACHE_FORMAT)
     path = pathlib.Path(directory) / f"symbols-{key}.safetensors"
     if path.exists():
-        t = load_file(str(path))
-        meta = json.loads(t.pop("_meta").numpy().tobytes().decode())
+        t, meta = load_file(str(path)), read_meta(path)
         cache = SymbolCache(t.pop("z"), t.pop("y"), {}, t.pop("partner").numpy(),
                             meta.pop("image_size"), meta)
         cache.masks = {k[len("mask."):]: v for k, v in t.items()}
     else:
         cache = build(base, points, paths, stride, spacing)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        meta = json.dumps({**cache.meta, "image_size": cache.image_size}).encode()
         tensors = {"z": cache.z, "y": cache.y, "partner": torch.from_numpy(cache.partner),
-                   "_meta": torch.frombuffer(bytearray(meta), dtype=torch.uint8),
                    **{f"mask.{k}": v for k, v in cache.masks.items()}}
-        tmp = path.with_name(path.name + ".tmp")
-        save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp))
-        os.replace(tmp, path)
+        write_tensors(path, tensors, {**cache.meta, "image_size": cache.image_size})
         log.info("wrote symbol cache %s (%d rows)", path, len(cache))
     cache.meta["data_key"] = key
     return cache

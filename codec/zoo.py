@@ -174,13 +174,11 @@ def _compose(name: str, manifest: dict, seen: tuple[str, ...]) -> LoadedModel:
 
 
 def load(name_or_path: str = "sparc", _seen: tuple[str, ...] = ()) -> LoadedModel:
+    if name_or_path in _seen:  # an alias or a composed model that leads back to itself
+        raise ModelNotFound(f"zoo loop: {' -> '.join((*_seen, name_or_path))}")
     target = alias_of(name_or_path)
     if target is not None:
-        if target in _seen or target == name_or_path:
-            raise ModelNotFound(f"zoo alias loop: {' -> '.join((*_seen, name_or_path, target))}")
         return load(target, (*_seen, name_or_path))
-    if name_or_path in _seen:
-        raise ModelNotFound(f"zoo loop: {' -> '.join((*_seen, name_or_path))}")
     manifest = _manifest_of(name_or_path)
     if manifest is not None and "compose" in manifest:
         return _compose(name_or_path, manifest, _seen)

@@ -108,3 +108,16 @@ def test_the_default_sparc_is_an_alias_of_a_trained_ladder_point():
     assert target is not None and target.startswith(("sparc-q", "sparc-temporal-q"))
     assert load("sparc").weights_hash == load(target).weights_hash
     assert alias_of("hyperprior") is None
+
+
+def test_an_alias_that_leads_back_to_itself_is_an_error_not_a_recursion(tmp_path, monkeypatch):
+    import codec.zoo
+
+    monkeypatch.setattr(codec.zoo, "ZOO_DIR", tmp_path)
+    (tmp_path / "a.json").write_text('{"alias": "b"}')
+    (tmp_path / "b.json").write_text('{"alias": "a"}')
+    (tmp_path / "c.json").write_text('{"alias": "c"}')
+    with pytest.raises(ModelNotFound, match="zoo loop: a -> b -> a"):
+        load("a")
+    with pytest.raises(ModelNotFound, match="zoo loop: c -> c"):
+        load("c")
