@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import pathlib
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,7 +32,7 @@ from codec.latent_cache import LatentCache
 from codec.losses import multi_camera_tilted_rate
 from codec.selector import hard_mask
 from codec.sparc import SPARC, SparcConfig
-from codec.train import _load_checkpoint, run_checkpointed
+from codec.train import _load_checkpoint, cosine_lr, run_checkpointed
 from codec.zoo import LoadedModel
 from codec.zoo import save as save_zoo
 from sparc_stream.config import ConfigError
@@ -106,9 +105,7 @@ class SparcTrainConfig:
 
 def lr_at(cfg: SparcTrainConfig, step: int, peak: float) -> float:
     """Linear warm-up over 50 steps, then cosine from ``peak`` to ``min_lr``."""
-    warm = min(1.0, (step + 1) / 50)
-    cos = 0.5 * (1 + math.cos(math.pi * min(step, cfg.steps) / cfg.steps))
-    return warm * (cfg.min_lr + (peak - cfg.min_lr) * cos)
+    return cosine_lr(step, cfg.steps, peak, cfg.min_lr, warmup=50)
 
 
 class SparcTrainer:

@@ -26,8 +26,7 @@ from codec.latent_cache import read_meta, source_key, write_tensors
 from codec.selector import hard_mask
 from codec.sparc import SPARC
 from codec.temporal import TemporalPrior
-from codec.train import _load_checkpoint, run_checkpointed
-from codec.train import _lr as cosine_lr
+from codec.train import _load_checkpoint, cosine_lr, run_checkpointed
 from codec.zoo import LoadedModel
 from sparc_stream.config import ConfigError
 from sparc_stream.types import CAMERAS
@@ -254,7 +253,7 @@ class TemporalTrainer:
         rng = np.random.default_rng([self.cfg.seed, self.step])
         rows = rng.choice(self.train_rows, size=self.cfg.batch)
         for g in self.opt.param_groups:
-            g["lr"] = cosine_lr(self.cfg, self.step)
+            g["lr"] = cosine_lr(self.step, self.cfg.steps, self.cfg.lr, self.cfg.min_lr)
         self.prior.train()
         bits = stream_bits(self.bb, self.prior, self.train_data, rows,
                            self._sources(rng, len(rows)))

@@ -107,10 +107,15 @@ def evaluate(model: SPARC, frames: np.ndarray) -> dict:
     return {"bpp": torch.cat(rates).mean().item(), "psnr": torch.cat(psnrs).mean().item()}
 
 
+def cosine_lr(step: int, steps: int, peak: float, floor: float, warmup: int = 100) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine from ``peak`` to ``floor``."""
+    warm = min(1.0, (step + 1) / warmup)
+    cos = 0.5 * (1 + math.cos(math.pi * min(step, steps) / steps))
+    return warm * (floor + (peak - floor) * cos)
+
+
 def _lr(cfg: BackboneTrainConfig, step: int) -> float:
-    warm = min(1.0, (step + 1) / 100)
-    cos = 0.5 * (1 + math.cos(math.pi * min(step, cfg.steps) / cfg.steps))
-    return warm * (cfg.min_lr + (cfg.lr - cfg.min_lr) * cos)
+    return cosine_lr(step, cfg.steps, cfg.lr, cfg.min_lr)
 
 
 def _save_checkpoint(out: pathlib.Path, model, opt, step: int, cfg, history) -> None:
