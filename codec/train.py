@@ -37,6 +37,9 @@ log = logging.getLogger(__name__)
 @dataclass
 class BackboneTrainConfig:
     data: list[str] = field(default_factory=list, metadata={"help": "HDF5 demo files"})
+    val_data: list[str] = field(default_factory=list, metadata={
+        "help": "held-out demo files for the measured figures (seeds no training saw); "
+                "without them --val-frames random training frames are held out"})
     out: str = field(default="runs/codec_backbone", metadata={"help": "output directory"})
     N: int = field(default=64, metadata={"help": "transform channels (and channels of z)"})
     M: int = field(default=96, metadata={"help": "channels of the latent y"})
@@ -47,6 +50,12 @@ class BackboneTrainConfig:
     min_lr: float = field(default=1e-6, metadata={"help": "cosine schedule floor"})
     frame_stride: int = field(default=2, metadata={"help": "use every k-th frame of a demo"})
     val_frames: int = field(default=64, metadata={"help": "held-out frames for bpp/PSNR"})
+    distortion_size: int = field(default=0, metadata={
+        "help": "measure the distortion on frames area-averaged to this side (the policy "
+                "looks at 64²), so no bits go to detail it never sees; 0: full resolution"})
+    full_res_weight: float = field(default=0.1, metadata={
+        "help": "with --distortion-size: weight of the full-resolution MSE added to it, "
+                "which keeps the decoded frame free of detail that averages away"})
     checkpoint_every: int = field(default=250, metadata={"help": "steps between checkpoints"})
     threads: int = field(default=0, metadata={"help": "torch threads (0: torch's default)"})
     seed: int = field(default=0, metadata={"help": "random seed"})
@@ -64,6 +73,8 @@ class BackboneTrainConfig:
                 raise ConfigError(f"--{name} must be positive, got {getattr(self, name)}")
         if self.lmbda <= 0:
             raise ConfigError(f"--lmbda must be positive, got {self.lmbda}")
+        if self.distortion_size < 0 or self.full_res_weight < 0:
+            raise ConfigError("--distortion-size and --full-res-weight must not be negative")
 
 
 def load_frames(paths: list[str], stride: int) -> np.ndarray:
@@ -84,27 +95,55 @@ def _to_tensor(frames: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0
 
 
-def rd_loss(out: dict, x: torch.Tensor, lmbda: float) -> tuple[torch.Tensor, dict]:
+def _downscaled(x: torch.Tensor, size: int) -> torch.Tensor:
+    """Area averaging to ``size`` (what the policy does to its input); 0: unchanged."""
+    if not size or size >= x.shape[-1]:
+        return x
+    return torch.nn.functional.interpolate(x, size=(size, size), mode="area")
+
+
+def distortion(x_hat: torch.Tensor, x: torch.Tensor, size: int = 0,
+               full_res_weight: float = 0.0) -> torch.Tensor:
+    """MSE at ``size`` (0: full resolution), plus ``full_res_weight`` x the full MSE."""
+    mse = torch.mean((x_hat - x) ** 2)
+    if not size or size >= x.shape[-1]:
+        return mse
+    low = torch.mean((_downscaled(x_hat, size) - _downscaled(x, size)) ** 2)
+    return low + full_res_weight * mse
+
+
+def rd_loss(out: dict, x: torch.Tensor, lmbda: float, size: int = 0,
+            full_res_weight: float = 0.0) -> tuple[torch.Tensor, dict]:
     n_pix = x.shape[2] * x.shape[3]
     rate = bpp(out["likelihoods"], n_pix).mean()
-    mse = torch.mean((out["x_hat"] - x) ** 2)
-    loss = lmbda * 255.0**2 * mse + rate
-    return loss, {"bpp": rate.item(), "mse": mse.item(), "loss": loss.item()}
+    dist = distortion(out["x_hat"], x, size, full_res_weight)
+    loss = lmbda * 255.0**2 * dist + rate
+    return loss, {"bpp": rate.item(), "mse": dist.item(), "loss": loss.item()}
+
+
+def _psnr(x_hat: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    mse = ((x_hat - x) ** 2).flatten(1).mean(1)
+    return 10 * torch.log10(1.0 / mse.clamp_min(1e-10))
 
 
 @torch.no_grad()
-def evaluate(model: SPARC, frames: np.ndarray) -> dict:
-    """Estimated bpp and PSNR of the rounded (inference) path on held-out frames."""
+def evaluate(model: SPARC, frames: np.ndarray, size: int = 0) -> dict:
+    """Estimated bpp and PSNR of the rounded (inference) path on held-out frames; with
+    ``size`` also the PSNR of both area-averaged to that side (``psnr_<size>``)."""
     model.eval()
-    rates, psnrs = [], []
+    rates, psnrs, low = [], [], []
     for i in range(0, len(frames), 16):
         x = _to_tensor(frames[i:i + 16])
         out = model.backbone(x)
+        x_hat = out["x_hat"].clamp(0, 1)
         rates.append(bpp(out["likelihoods"], x.shape[2] * x.shape[3]))
-        mse = ((out["x_hat"].clamp(0, 1) - x) ** 2).flatten(1).mean(1)
-        psnrs.append(10 * torch.log10(1.0 / mse.clamp_min(1e-10)))
+        psnrs.append(_psnr(x_hat, x))
+        low.append(_psnr(_downscaled(x_hat, size), _downscaled(x, size)))
     model.train()
-    return {"bpp": torch.cat(rates).mean().item(), "psnr": torch.cat(psnrs).mean().item()}
+    result = {"bpp": torch.cat(rates).mean().item(), "psnr": torch.cat(psnrs).mean().item()}
+    if size:
+        result[f"psnr_{size}"] = torch.cat(low).mean().item()
+    return result
 
 
 def cosine_lr(step: int, steps: int, peak: float, floor: float, warmup: int = 100) -> float:
@@ -200,7 +239,11 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
     out = pathlib.Path(cfg.out)
     frames = load_frames(cfg.data, cfg.frame_stride)
     order = rng.permutation(len(frames))
-    val, train = frames[order[:cfg.val_frames]], frames[order[cfg.val_frames:]]
+    if cfg.val_data:  # held-out demos: every 8th frame (a chunk apart), evenly thinned
+        val, train = load_frames(cfg.val_data, 8), frames
+        val = val[np.linspace(0, len(val) - 1, min(cfg.val_frames, len(val))).astype(int)]
+    else:
+        val, train = frames[order[:cfg.val_frames]], frames[order[cfg.val_frames:]]
     log.info("%d training frames, %d held out, %s", len(train), len(val), frames.shape[1:])
     model = SPARC(SparcConfig(N=cfg.N, M=cfg.M, use_selector=False)).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=0.0)
@@ -212,12 +255,16 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
     elif cfg.init:
         init_from = _init_backbone(model, cfg.init)
     t0 = time.time()
+    if step == 0:  # the curve against steps starts from what training starts from
+        ev = evaluate(model, val, cfg.distortion_size)
+        history.append({"step": 0, **{f"val_{k}": v for k, v in ev.items()}, "wall_s": 0.0})
     bar = tqdm(total=cfg.steps, initial=step, desc="train codec backbone", unit="step")
     while step < cfg.steps:
         batch = _to_tensor(train[rng.integers(0, len(train), cfg.batch)])
         for g in opt.param_groups:
             g["lr"] = _lr(cfg, step)
-        loss, stats = rd_loss(model.backbone(batch), batch, cfg.lmbda)
+        loss, stats = rd_loss(model.backbone(batch), batch, cfg.lmbda, cfg.distortion_size,
+                              cfg.full_res_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -226,13 +273,14 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
         bar.update(1)
         bar.set_postfix(bpp=f"{stats['bpp']:.3f}", mse=f"{stats['mse']:.5f}")
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            ev = evaluate(model, val)
-            history.append({"step": step, **stats, "val_bpp": ev["bpp"], "val_psnr": ev["psnr"],
+            ev = evaluate(model, val, cfg.distortion_size)
+            history.append({"step": step, **stats, **{f"val_{k}": v for k, v in ev.items()},
                             "wall_s": time.time() - t0})
-            log.info("step %d: val bpp %.4f, PSNR %.2f dB", step, ev["bpp"], ev["psnr"])
+            log.info("step %d: held-out %s", step,
+                     ", ".join(f"{k} {v:.4f}" for k, v in ev.items()))
             _save_checkpoint(out, model, opt, step, cfg, history)
     bar.close()
-    final = evaluate(model, val)
+    final = evaluate(model, val, cfg.distortion_size)
     result = {"steps": step, "val": final, "history": history,
               "weights_hash": weights_hash(model.state_dict())}
     if cfg.ship:

@@ -25,13 +25,13 @@ def test_backbone_training_resumes_and_ships(tmp_path):
     cfg = BackboneTrainConfig(data=[str(data)], out=str(tmp_path / "run"), N=8, M=12, steps=6,
                               batch=4, frame_stride=1, val_frames=4, checkpoint_every=3, lr=1e-3)
     first = train_backbone(cfg)
-    assert first["steps"] == 6 and len(first["history"]) == 2
+    assert first["steps"] == 6 and [h["step"] for h in first["history"]] == [0, 3, 6]
     meta = json.loads((tmp_path / "run" / "last.json").read_text())
     assert meta["step"] == 6
 
     cfg.steps, cfg.resume, cfg.ship = 9, True, str(tmp_path / "zoo" / "bb.safetensors")
     second = train_backbone(cfg)
-    assert second["steps"] == 9 and [h["step"] for h in second["history"]] == [3, 6, 9]
+    assert second["steps"] == 9 and [h["step"] for h in second["history"]] == [0, 3, 6, 9]
 
     loaded = load(cfg.ship)
     assert loaded.manifest["trained"] and loaded.manifest["weights_hash"] == loaded.weights_hash
@@ -77,3 +77,18 @@ def test_training_can_start_from_a_zoo_backbone(tmp_path):
                                 **{**base, "N": 16})
     with pytest.raises(ConfigError, match="does not fit N=16"):
         train_backbone(wider)
+
+
+def test_distortion_at_the_policy_side_ignores_what_area_averaging_removes():
+    import torch
+
+    from codec.train import distortion
+
+    x = torch.full((1, 3, 8, 8), 0.5)
+    checker = (torch.arange(8)[:, None] + torch.arange(8)[None, :]) % 2 * 0.2 - 0.1
+    x_hat = x + checker  # zero mean over every 2x2 block
+    assert distortion(x_hat, x, size=4).item() < 1e-12
+    assert abs(distortion(x_hat, x).item() - 0.01) < 1e-6
+    assert abs(distortion(x_hat, x, size=4, full_res_weight=0.1).item() - 0.001) < 1e-6
+    shifted = x + 0.1  # a change the policy does see costs the same at both sides
+    assert abs(distortion(shifted, x, size=4).item() - distortion(shifted, x).item()) < 1e-6
