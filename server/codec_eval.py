@@ -117,6 +117,19 @@ def _psnr(raw: np.ndarray, decoded: np.ndarray) -> float:
     return float(10 * np.log10(255.0**2 / max(mse, 1e-10)))
 
 
+def _area(image: np.ndarray, size: int) -> np.ndarray:
+    """``image`` (H, W, 3) area-averaged to ``size``² as the policy sees it (H a multiple)."""
+    k = image.shape[0] // size
+    return image.astype(np.float64).reshape(size, k, size, k, 3).mean((1, 3))
+
+
+def _psnr_policy(raw: np.ndarray, decoded: np.ndarray, size: int) -> float:
+    """PSNR of both frames at the policy's input side (what it looks at)."""
+    if raw.shape[0] % size or raw.shape[1] != raw.shape[0]:
+        return _psnr(raw, decoded)
+    return _psnr(_area(raw, size), _area(decoded, size))
+
+
 def _policy_figures(policy, raw: list[np.ndarray], decoded: list[np.ndarray], demo, t: int,
                     seed: int) -> tuple[float, float, float]:
     """Action loss on raw and on decoded frames (same noise), and the squared difference
@@ -175,10 +188,12 @@ class _LearnedChecks:
 
 
 def _summary(rows: list[tuple]) -> dict[str, Any]:
-    """Mean figures of observations ``(task, bpp, psnr, raw loss, loss, chunk mse)``."""
-    bpp, psnr, raw_loss, loss, chunk_mse = (np.mean(v)
-                                            for v in list(zip(*rows, strict=True))[1:])
+    """Mean figures of observations ``(task, bpp, psnr, psnr at the policy's side, raw
+    loss, loss, chunk mse)``."""
+    bpp, psnr, psnr_policy, raw_loss, loss, chunk_mse = (
+        np.mean(v) for v in list(zip(*rows, strict=True))[1:])
     return {"observations": len(rows), "bpp": float(bpp), "psnr": float(psnr),
+            "psnr_policy_input": float(psnr_policy),
             "action_loss": float(loss), "action_loss_raw": float(raw_loss),
             "action_distortion": float(loss - raw_loss), "chunk_mse": float(chunk_mse)}
 
@@ -196,7 +211,8 @@ def evaluate(label: str | None, name: str, options: dict[str, Any], policy,
     learned = (_LearnedChecks(first.loaded, cams, args.maps_per_camera)
                if isinstance(first, SparcEncoder) else None)
     per_cam: dict[str, dict[str, list[float]]] = {c: {"bpp": [], "psnr": []} for c in cams}
-    rows: list[tuple] = []  # per observation: task, bpp, psnr, raw loss, loss, chunk mse
+    rows: list[tuple] = []  # per observation: task, bpp, psnr, policy psnr, losses, chunk mse
+    side = policy.config.input_size
     for e, demo in enumerate(_demos(files, args.max_demos)):
         streams.reset()
         if learned is not None:
@@ -216,6 +232,8 @@ def evaluate(label: str | None, name: str, options: dict[str, Any], policy,
                 decoded.append(out)
             rows.append((demo.task, np.mean([per_cam[c]["bpp"][-1] for c in cams]),
                          np.mean([per_cam[c]["psnr"][-1] for c in cams]),
+                         np.mean([_psnr_policy(r, d, side)
+                                  for r, d in zip(raw, decoded, strict=True)]),
                          *_policy_figures(policy, raw, decoded, demo, t, seed=1000 * e + t)))
     if not rows:
         raise ConfigError(f"--frames {files}: no observations to evaluate")

@@ -69,6 +69,9 @@ def test_classical_and_learned_codecs_in_one_rate_distortion_run(rd, capsys):
         for p in r["per_task"].values():
             assert p["observations"] == 3
             assert {"bpp", "psnr", "action_distortion", "chunk_mse"} <= set(p)
+            # Area averaging to the policy's side can only shrink the error (Jensen), and
+            # at the tiny policy's 16² of its frames it does shrink it.
+            assert p["psnr_policy_input"] > p["psnr"]
         assert r["bpp"] == pytest.approx(np.mean([p["bpp"] for p in r["per_task"].values()]))
     for task in ("lift", "stack"):
         assert low["per_task"][task]["bpp"] < high["per_task"][task]["bpp"]
