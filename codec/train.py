@@ -216,17 +216,19 @@ def run_checkpointed(trainer, until: int | None, desc: str, postfix) -> dict:
     return trainer.history[-1]
 
 
-def _init_backbone(model: SPARC, name: str) -> dict:
-    """Copy a zoo model's backbone into ``model``; what it was, for the manifest."""
+def _init_backbone(model: SPARC | None, name: str) -> dict:
+    """Copy a zoo model's backbone into ``model`` (None: a resumed run, which only
+    names it again); what it was, for the manifest."""
     from codec.zoo import load
 
     start = load(name)
-    try:
-        model.backbone.load_state_dict(start.model.backbone.state_dict())
-    except RuntimeError as e:  # other widths: say which, not a page of tensor shapes
-        raise ConfigError(f"--init {name}: its backbone does not fit N={model.cfg.N}, "
-                          f"M={model.cfg.M}: {str(e).splitlines()[0]}") from e
-    log.info("initialised from %s (%s)", name, start.model_id)
+    if model is not None:
+        try:
+            model.backbone.load_state_dict(start.model.backbone.state_dict())
+        except RuntimeError as e:  # other widths: say which, not a page of tensor shapes
+            raise ConfigError(f"--init {name}: its backbone does not fit N={model.cfg.N}, "
+                              f"M={model.cfg.M}: {str(e).splitlines()[0]}") from e
+        log.info("initialised from %s (%s)", name, start.model_id)
     return {"model": name, "model_id": start.model_id, "weights_hash": start.weights_hash}
 
 
@@ -252,6 +254,9 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
     if cfg.resume and (out / "last.safetensors").exists():
         step, history = _load_checkpoint(out, model, opt)
         log.info("resumed at step %d", step)
+        started = json.loads((out / "last.json").read_text())["config"].get("init", "")
+        if started:  # the run began as a fine-tune: its manifest still says of what
+            init_from = _init_backbone(None, started)
     elif cfg.init:
         init_from = _init_backbone(model, cfg.init)
     t0 = time.time()

@@ -73,6 +73,12 @@ def test_training_can_start_from_a_zoo_backbone(tmp_path):
     assert tuned.manifest["init"] == {"model": start, "model_id": first.model_id,
                                       "weights_hash": first.weights_hash}
     assert tuned.model_id == f"{first.model_id}-ft2"
+    # Resumed without --init (a resume ignores it), it still names what it started from.
+    cfg.steps, cfg.resume, cfg.init = 3, True, ""
+    train_backbone(cfg)
+    resumed = load(cfg.ship)
+    assert resumed.manifest["init"]["weights_hash"] == first.weights_hash
+    assert resumed.model_id == f"{first.model_id}-ft3"
     wider = BackboneTrainConfig(out=str(tmp_path / "c"), steps=1, init=start,
                                 **{**base, "N": 16})
     with pytest.raises(ConfigError, match="does not fit N=16"):
