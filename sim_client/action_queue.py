@@ -3,9 +3,13 @@
 The robot executes one action per control step from this queue and asks for a
 new observation to be answered when the queue falls to ``chunk_size_threshold`` of
 a chunk (LeRobot's async inference, SPARC's real-world setup: threshold 0.5).
-A chunk answering the observation taken at step ``t`` holds actions for steps
-``t, t+1, ...``; actions for steps already executed are dropped, and where an
-action is already queued for a step the two are aggregated.
+Row ``k`` of a chunk is the action due after ``k`` more actions from the state
+it observed. :meth:`add_answer` places a chunk by the actions the robot executed
+since its observation: their rows are dropped, and where an action is already
+queued for a step the two are aggregated. Steps the robot stalled through do not
+count (holding its pose, it is still where the chunk starts), which is also how
+`sparc eval --delay` replays a delay: the first chunk of an episode, waited for
+standing still, is executed from row 0.
 """
 
 from __future__ import annotations
@@ -22,6 +26,13 @@ AGGREGATE: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
     "average": lambda old, new: 0.5 * old + 0.5 * new,
     "conservative": lambda old, new: 0.7 * old + 0.3 * new,
 }
+
+
+def _chunk(actions) -> np.ndarray:
+    actions = np.asarray(actions, dtype=np.float32)
+    if actions.ndim != 2:
+        raise ValueError(f"an action chunk is 2-D (steps, dims), got shape {actions.shape}")
+    return actions
 
 
 class ActionQueue:
@@ -51,21 +62,33 @@ class ActionQueue:
 
     def add_chunk(self, obs_step: int, actions: np.ndarray) -> int:
         """Queue a chunk answering the observation of step ``obs_step``; returns actions kept."""
-        actions = np.asarray(actions, dtype=np.float32)
-        if actions.ndim != 2:
-            raise ValueError(f"an action chunk is 2-D (steps, dims), got shape {actions.shape}")
-        kept = 0
+        actions = _chunk(actions)
         with self._lock:
-            for i, action in enumerate(actions):
-                step = obs_step + i
-                if step < self.next_step:
-                    self.dropped += 1
-                    continue
-                old = self._actions.get(step)
-                self._actions[step] = action if old is None else self._aggregate(old, action)
-                kept += 1
-            if kept == 0:
-                self.stale_chunks += 1
+            return self._add(obs_step, actions)
+
+    def add_answer(self, actions: np.ndarray, executed_since: int) -> int:
+        """Queue a chunk whose observation was taken ``executed_since`` executed actions
+        ago (stalled steps excluded); returns actions kept. Aligning by control steps
+        instead skips the first rows of a chunk the robot stood still waiting for, and the
+        plan never catches up: Lift 0/5 against 5/5 at 8 steps of delay (seeds 42-46)."""
+        if executed_since < 0:
+            raise ValueError(f"executed_since must be >= 0, got {executed_since}")
+        actions = _chunk(actions)
+        with self._lock:
+            return self._add(self.next_step - executed_since, actions)
+
+    def _add(self, first_step: int, actions: np.ndarray) -> int:
+        kept = 0
+        for i, action in enumerate(actions):
+            step = first_step + i
+            if step < self.next_step:
+                self.dropped += 1
+                continue
+            old = self._actions.get(step)
+            self._actions[step] = action if old is None else self._aggregate(old, action)
+            kept += 1
+        if kept == 0:
+            self.stale_chunks += 1
         return kept
 
     def pop(self) -> np.ndarray | None:

@@ -5,8 +5,8 @@
 
 An observation (rendered only when one is needed) goes out as raw frames plus
 an obs message (see :mod:`sim_client.link`); the chunk answering it feeds an
-:class:`~sim_client.action_queue.ActionQueue` at the control step the
-observation was taken.
+:class:`~sim_client.action_queue.ActionQueue` past the rows for the actions
+executed since the observation (stalled steps do not count).
 
 * **realtime**: the wall clock runs at ``control_freq``, one action per tick.
   A new observation is asked for when the queue falls to the threshold and
@@ -61,6 +61,7 @@ class _Pending:
     capture_ms: float
     sent: Sent
     committed: int = 0  # committed actions sent with it
+    executed: int = 0  # actions the robot had executed in the episode when it was taken
 
 
 class SimClient:
@@ -135,7 +136,7 @@ class SimClient:
                     queue = self._new_queue(len(msg.actions))
                     queue.next_step = ep.steps
                 before = queue.dropped
-                queue.add_chunk(pending.step, msg.actions)
+                queue.add_answer(msg.actions, _executed(ep) - pending.executed)
                 ep.dropped_actions += queue.dropped - before
                 self.metrics.drop("actions", queue.dropped - before)
                 if in_flight is not None and msg.obs_seq >= in_flight.sent.seq:
@@ -220,7 +221,7 @@ class SimClient:
         sent = self.link.publish(images, state, self.env.task, self.instruction, capture_ns,
                                  committed)
         pending = _Pending(ep.steps, start, capture_ms, sent,
-                           0 if committed is None else len(committed))
+                           0 if committed is None else len(committed), _executed(ep))
         self._pending[sent.seq] = pending
         ep.observations += 1
         self.metrics.count("observations")
@@ -253,7 +254,8 @@ class SimClient:
             "capture_ms": pending.capture_ms, "publish_ms": pending.sent.publish_ms,
             "roundtrip_ms": roundtrip, "e2e_ms": e2e, "raw_bytes": pending.sent.raw_bytes,
             "obs_bytes": pending.sent.obs_bytes,
-            "late_steps": ep.steps - pending.step, "chunk": len(msg.actions),
+            "late_steps": ep.steps - pending.step,
+            "executed_since": _executed(ep) - pending.executed, "chunk": len(msg.actions),
             "committed": pending.committed,
             "server_id": msg.server_id, "server": dict(msg.timings)})
         if self.recorder is not None:
@@ -292,6 +294,11 @@ class SimClient:
         if force or now >= self._next_telemetry:
             self.link.publish_telemetry()
             self._next_telemetry = now + self.cfg.telemetry_period_s
+
+
+def _executed(ep: EpisodeResult) -> int:
+    """Actions executed in the episode so far: a stall holds the pose and executes none."""
+    return ep.steps - ep.stalls
 
 
 # ------------------------------------------------------------------ entry points

@@ -25,6 +25,26 @@ def test_actions_for_executed_steps_are_dropped():
     assert q.add_chunk(0, chunk(1.0, n=2)) == 0 and q.stale_chunks == 1
 
 
+def rows(n=4, dims=2):
+    """A chunk whose row k reads k."""
+    return np.repeat(np.arange(n, dtype=np.float32)[:, None], dims, axis=1)
+
+
+def test_a_chunk_starts_after_the_actions_executed_since_its_observation():
+    q = ActionQueue(chunk_size=4)
+    q.pop(), q.pop()  # two steps stood still waiting for the first chunk: nothing executed
+    assert q.add_answer(rows(), executed_since=0) == 4 and q.dropped == 0
+    assert q.pop()[0] == 0  # row 0 from the pose the observation saw, not row 2
+    # observed now; then one action executed and one step stalled (queue run dry on purpose)
+    q = ActionQueue(chunk_size=4)
+    q.add_chunk(0, rows(1))
+    q.pop(), q.pop()
+    assert q.add_answer(rows(), executed_since=1) == 3 and q.dropped == 1
+    assert [q.pop()[0] for _ in range(3)] == [1, 2, 3]
+    with pytest.raises(ValueError, match="executed_since"):
+        q.add_answer(rows(), executed_since=-1)
+
+
 @pytest.mark.parametrize("mode, expected", [
     ("latest_only", 1.0), ("average", 0.5), ("weighted_average", 0.7), ("conservative", 0.3),
 ])

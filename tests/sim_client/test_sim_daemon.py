@@ -166,11 +166,31 @@ def test_realtime_queue_drops_the_steps_a_late_chunk_missed(env, tmp_path):
     assert rc == 0
     (ep,) = report["episodes"]
     assert ep["chunks"] >= 2 and ep["stalls"] < ep["steps"] == 30
-    # every action a chunk held for a step already executed was dropped, no more, no less
-    assert ep["dropped_actions"] == sum(r["late_steps"] for r in report["observations"])
+    # every row for an action executed since the observation was dropped, no more, no less:
+    # steps stood still (waiting for the first chunk at least) do not use up rows
+    records = report["observations"]
+    assert ep["dropped_actions"] == sum(r["executed_since"] for r in records)
+    assert all(0 <= r["executed_since"] <= r["late_steps"] for r in records)
+    assert ep["stalls_before_first_chunk"] >= 1 and records[0]["executed_since"] == 0
     played = [a for a in executed if a[1] == 0.5]  # the responder's mark
     assert len(played) == ep["steps"] - ep["stalls"]
     assert all(0 <= round(float(a[0]) * 100) < 8 for a in played)
+    assert round(float(played[0][0]) * 100) == 0  # the first chunk from its first row
+
+
+@pytest.mark.sim
+def test_realtime_plays_a_late_first_chunk_from_its_first_row(env, tmp_path):
+    """200 ms late at 20 Hz: the robot stands still 4+ steps for its first chunk, which
+    still starts at row 0 (the pose it observed), as `sparc eval --delay` replays it."""
+    rc, report, executed, _ = run_sim(env, tmp_path, chunk=16, horizon=16, control_freq=20.0,
+                                      extra_latency_ms=200.0, obs_timeout_s=5.0)
+    assert rc == 0
+    (ep,) = report["episodes"]
+    assert ep["stalls_before_first_chunk"] >= 4
+    played = [round(float(a[0]) * 100) for a in executed if a[1] == 0.5]
+    assert played and played[:4] == list(range(min(4, len(played))))
+
+
 
 
 @pytest.mark.sim
