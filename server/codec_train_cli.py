@@ -163,9 +163,10 @@ def run_temporal(cfg) -> dict:
 
 
 def temporal_name(name: str) -> str:
-    """The zoo name of ``name`` composed with the temporal prior."""
-    if name == "hyperprior":
-        return "temporal"
+    """The zoo name of ``name`` composed with the temporal prior: the backbone ladder's
+    ``hyperprior[-qK]`` -> ``temporal[-qK]``, ``sparc-qK`` -> ``sparc-temporal-qK``."""
+    if name == "hyperprior" or name.startswith("hyperprior-q"):
+        return name.replace("hyperprior", "temporal", 1)
     return name.replace("sparc-", "sparc-temporal-", 1) if name.startswith("sparc-") \
         else f"{name}-temporal"
 

@@ -98,3 +98,14 @@ def test_export_ships_weights_with_their_own_eval_only(demo_file, tmp_path):
     assert weights.read_bytes() == before
     assert (weights.stat().st_mtime_ns, weights.stat().st_ino) == (stat.st_mtime_ns, stat.st_ino)
     assert json.loads(zoo.with_suffix(".json").read_text())["notes"] == ["re-exported"]
+
+
+def test_temporal_models_are_named_after_their_ladder():
+    from codec.streams import family
+    from server.codec_train_cli import temporal_name
+
+    names = {n: temporal_name(n) for n in ("hyperprior", "hyperprior-q2", "sparc-q3", "mine")}
+    assert names == {"hyperprior": "temporal", "hyperprior-q2": "temporal-q2",
+                     "sparc-q3": "sparc-temporal-q3", "mine": "mine-temporal"}
+    # a composed backbone point belongs to the temporal ladder, as the bare prior does
+    assert family("sparc", {"weights": names["hyperprior-q2"]}) == "temporal"
