@@ -300,6 +300,9 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
             "frames": {"train": int(len(train)), "held_out": int(len(val)),
                        "size": list(frames.shape[1:3])},
             "held_out_estimate": final, "wall_s_this_run": time.time() - t0,
+            # the held-out curve against steps, to see whether training has converged
+            "held_out_curve": [{k: v for k, v in h.items() if k == "step" or k == "wall_s"
+                                or k.startswith("val_")} for h in history],
         }
         if init_from is not None:
             manifest["init"] = init_from

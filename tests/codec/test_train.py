@@ -35,6 +35,8 @@ def test_backbone_training_resumes_and_ships(tmp_path):
 
     loaded = load(cfg.ship)
     assert loaded.manifest["trained"] and loaded.manifest["weights_hash"] == loaded.weights_hash
+    curve = loaded.manifest["held_out_curve"]
+    assert [c["step"] for c in curve] == [0, 3, 6, 9] and all("val_bpp" in c for c in curve)
     frame = HyperpriorEncoder(loaded).encode(synthetic_frame(64, 64))
     assert HyperpriorDecoder(loaded).decode(frame).shape == (64, 64, 3)
 
