@@ -17,6 +17,11 @@ The contract between robot, edge and server (the sim client codes against it too
   ``capture_to_send_ms`` (capture -> publish; the server subtracts it from its own
   receive time to get the network time). ``Frame.seq`` stays the codec stream's
   own number, used by ``depends_on``.
+* The server answers each observation on ``sparc/<robot>/actions`` with
+  ``Actions`` (``obs_seq = seq``) or, when it gave up on that observation (a frame
+  lost, undecodable or refused, a refresh pending, ...), with one ``ObsDropped``
+  naming the reason; the robot takes both on that key and re-observes at once on a
+  notice for the observation in flight (``server/daemon.py``, ``sim_client/daemon.py``).
 * The edge serves ``Control(kind="refresh")`` on ``sparc/<robot>/control``: the
   next frame of that camera (every camera when ``camera == ""``) decodes on its
   own. It also refreshes every stream when a server's liveliness token appears

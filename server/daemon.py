@@ -18,6 +18,15 @@ See ``edge/daemon.py`` for the contract between robot, edge and server. Here:
   ``payload_bytes.<cam>`` and ``latent_bytes.<cam>`` (y + z, the paper's bpp
   figure); and ``assemble_ms`` (first frame -> complete), ``queue_wait_ms``,
   ``policy_ms``, ``server_ms`` (first frame -> publish), ``capture_to_actions_ms``.
+* An observation the server gives up on gets, instead of actions, one
+  ``ObsDropped`` on the same ``sparc/<robot>/actions`` key (at most one per obs seq;
+  ``reason`` one of ``wire.DROP_REASONS``, counted as ``told_dropped.<reason>``): a
+  frame of it did not decode or was refused, its frames are overdue
+  (``--frames-overdue-s``, or three times the slowest recent completion: a frame
+  lost on the way), its obs message was lost, a later one completed first, it timed
+  out (``--max-obs-age-s``), a newer one superseded it, the obs was refused on
+  arrival, or the policy gave no actions. The robot then observes again at once
+  instead of waiting out its own timeout.
 * A stream gap, a coding-state mismatch or a corrupt payload is counted
   (``decode_errors.<cam>.<kind>``, ``gaps.frame.<cam>``), logged, the frame
   dropped and a refresh asked of the edge on ``sparc/<robot>/control`` (at most
@@ -43,6 +52,7 @@ See ``edge/daemon.py`` for the contract between robot, edge and server. Here:
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
@@ -80,6 +90,7 @@ from sparc_stream.types import STATE_DIM, Observation
 log = logging.getLogger(__name__)
 
 EXPIRE_EVERY_S = 0.1
+NOTIFIED_MEMORY = 1024  # obs seqs remembered as told dropped (at most one notice each)
 STREAM_ERRORS = ((StreamGap, "stream_gap"), (StateMismatch, "state_mismatch"),
                  (CorruptPayload, "corrupt"), (CodecError, "codec_error"),
                  (Exception, "unexpected"))
@@ -96,7 +107,7 @@ class ServerDaemon:
         self.server_id = cfg.resolved_server_id()
         self._session = zsession
         self._decoders = decoders
-        self._assembler = Assembler(cfg.cameras, cfg.max_obs_age_s)
+        self._assembler = Assembler(cfg.cameras, cfg.max_obs_age_s, cfg.frames_overdue_s)
         self._inbox = ByteInbox(cfg.inbox_bytes)  # (kind, payload) from the Zenoh callbacks
         self._slot = LatestSlot()
         self._broken: dict[str, str] = {}  # camera -> why, until its next refresh frame
@@ -104,6 +115,8 @@ class ServerDaemon:
         self._last_good: dict[str, int] = {}  # camera -> last frame seq decoded
         self._undeclare: list = []
         self._recorder = recorder  # --rerun
+        self._notified: collections.OrderedDict[int, None] = collections.OrderedDict()
+        self._notified_lock = threading.Lock()  # the Zenoh, decode and policy threads tell
 
     # ------------------------------------------------------------------ wiring
 
@@ -165,19 +178,21 @@ class ServerDaemon:
         unknown = [c for c in obs.cameras if c not in self.cfg.cameras]
         missing = [c for c in self.policy.cameras if c not in obs.cameras]
         if unknown:
-            reject(self.metrics, "obs", "camera", where,
-                   f"obs {obs.seq} names cameras {unknown} this server does not decode")
+            reason, why = "camera", f"obs {obs.seq} names cameras {unknown} this server does " \
+                "not decode"
         elif missing:
-            reject(self.metrics, "obs", "camera", where,
-                   f"obs {obs.seq} lacks cameras {missing} that the policy reads")
+            reason, why = "camera", f"obs {obs.seq} lacks cameras {missing} that the policy reads"
         elif obs.state.shape != (STATE_DIM,):
-            reject(self.metrics, "obs", "state", where, f"obs {obs.seq} has a state of "
-                   f"{obs.state.shape[0]} entries, expected {STATE_DIM}")
+            reason, why = "state", (f"obs {obs.seq} has a state of {obs.state.shape[0]} "
+                                    f"entries, expected {STATE_DIM}")
         elif max(obs.height, obs.width) > self.cfg.max_image_side:
-            reject(self.metrics, "obs", "size", where, f"obs {obs.seq} is {obs.height}x"
-                   f"{obs.width}, over --max-image-side {self.cfg.max_image_side}")
+            reason, why = "size", (f"obs {obs.seq} is {obs.height}x{obs.width}, over "
+                                   f"--max-image-side {self.cfg.max_image_side}")
         else:
             self._hand_over(("obs", obs, time.perf_counter()), approx_bytes(obs))
+            return
+        reject(self.metrics, "obs", reason, where, why)
+        self._tell_dropped(obs.seq, "refused")
 
     def _hand_over(self, item: tuple, nbytes: int) -> None:
         if self._inbox.put(item, nbytes):
@@ -202,6 +217,9 @@ class ServerDaemon:
             if time.perf_counter() >= next_expire:
                 self._expire()
                 next_expire = time.perf_counter() + EXPIRE_EVERY_S
+            for seq, reason in self._assembler.gave_up:
+                self._tell_dropped(seq, reason)
+            self._assembler.gave_up.clear()
 
     def _decode(self, cam: str, arrival: Arrival, obs: wire.Obs) -> None:
         frame = arrival.frame
@@ -213,7 +231,7 @@ class ServerDaemon:
             return
         if cam in self._broken and not frame.refresh:
             self.metrics.drop(f"awaiting_refresh.{cam}")
-            self._assembler.failed(frame.obs_seq)
+            self._assembler.failed(frame.obs_seq, "awaiting_refresh")
             self._ask_refresh(cam, self._broken[cam], frame.seq)
             return
         if time.perf_counter() - arrival.received > self.cfg.max_obs_age_s:
@@ -250,8 +268,10 @@ class ServerDaemon:
         done = self._assembler.decoded(cam, frame.obs_seq, image, timings, time.perf_counter())
         if done is not None:
             self.metrics.count("observations_complete")
-            if self._slot.put(done) is not None:
+            superseded = self._slot.put(done)
+            if superseded is not None:
                 self.metrics.drop("obs_superseded")
+                self._tell_dropped(superseded.obs.seq, "superseded")
 
     def _frame_timings(self, cam: str, arrival: Arrival, decode_ms: float) -> dict[str, float]:
         frame, m = arrival.frame, self.metrics
@@ -292,7 +312,7 @@ class ServerDaemon:
         # grows, skip the old frames and restart the stream at a refresh frame (frames that
         # wait for one are dropped without decoding, so the backlog drains fast).
         n = self.metrics.count(f"dropped.stale.{cam}")
-        self._assembler.failed(frame.obs_seq)
+        self._assembler.failed(frame.obs_seq, "stale")
         if frame.refresh:
             return  # a P-frame after it meets a gap, which asks for the refresh
         if cam not in self._broken and (n <= 10 or n % 1000 == 0):
@@ -304,7 +324,7 @@ class ServerDaemon:
     def _stale_camera(self, cam: str, frame: wire.Frame, obs: wire.Obs) -> None:
         # Decoded, for the stream's memory; but a frozen camera must not reach the policy.
         n = self.metrics.count(f"refused.stale_camera.{cam}")
-        self._assembler.failed(frame.obs_seq)
+        self._assembler.failed(frame.obs_seq, "stale_camera")
         if n <= 10 or n % 1000 == 0:
             log.warning("camera %s: frame %d was captured %.3g s before obs %d, over "
                         "--max-frame-age-s %s: observation refused (%d so far)", cam, frame.seq,
@@ -323,7 +343,7 @@ class ServerDaemon:
 
     def _refuse(self, cam: str, frame: wire.Frame, e: ModelMismatch) -> None:
         n = self.metrics.count(f"refused.model_mismatch.{cam}")
-        self._assembler.failed(frame.obs_seq)
+        self._assembler.failed(frame.obs_seq, "model_mismatch")
         if n == 1 or n % self.cfg.mismatch_log_every == 0:
             log.error("camera %s: refusing frame %d (%d refused so far): %s; start the server "
                       "with the edge's --codec and --codec-weights", cam, frame.seq, n, e)
@@ -333,6 +353,19 @@ class ServerDaemon:
         for what, n in self._assembler.dropped.items():
             self.metrics.drop(what, n)
         self._assembler.dropped.clear()
+
+    def _tell_dropped(self, obs_seq: int, reason: str) -> None:
+        """Tell the robot that observation ``obs_seq`` will get no answer (once per seq), so
+        it observes again at once instead of waiting out its timeout."""
+        with self._notified_lock:
+            if obs_seq in self._notified:
+                return
+            self._notified[obs_seq] = None
+            while len(self._notified) > NOTIFIED_MEMORY:
+                self._notified.popitem(last=False)
+        self._actions_pub.put(wire.ObsDropped(robot=self.cfg.robot, obs_seq=obs_seq,
+                                              reason=reason, server_id=self.server_id))
+        self.metrics.count(f"told_dropped.{reason}")
 
     # ------------------------------------------------------------------ policy
 
@@ -368,9 +401,11 @@ class ServerDaemon:
             n = m.count(f"policy_errors.{type(e).__name__}")
             if n <= 10 or n % 1000 == 0:
                 log.error("obs %d: no actions (%d so far): %s", obs.seq, n, e)
+            self._tell_dropped(obs.seq, "policy_error")
             return
         except Exception as e:  # noqa: BLE001  the message boundary: logged, counted, dropped
             unexpected(m, "policy", f"robot {self.cfg.robot} obs {obs.seq}", e)
+            self._tell_dropped(obs.seq, "policy_error")
             return
         self._actions_pub.put(msg)
         if self._recorder is not None:

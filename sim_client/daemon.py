@@ -17,6 +17,12 @@ executed since the observation (stalled steps do not count).
   network): publish, wait for the answer (a timeout publishes again and is
   counted), execute the first ``chunk * (1 - threshold)`` actions, repeat.
 
+In both modes a server's :class:`~sparc_stream.wire.ObsDropped` for the
+observation in flight (the server gave up on it: a frame lost or undecodable, a
+refresh pending, ...) ends the wait at once: the robot observes again, counts
+``obs_dropped_by_server.<reason>`` and ``server_drops`` in the episode. A notice
+for any other observation is ignored (``obs_dropped_ignored``).
+
 Per episode: success, steps, stalls, timeouts and the latency from obs publish
 to actions receive; with ``--results-json`` the episodes, one record per
 answered observation and the telemetry go to a JSON file.
@@ -103,7 +109,8 @@ class SimClient:
         self._pending.clear()
         self._gripper = GRIPPER_OPEN
         for answer in self.link.answers():  # left over from the previous episode
-            self._stale(answer)
+            if isinstance(answer.msg, wire.Actions):
+                self._stale(answer)
         ep = EpisodeResult(index, seed)
         if self.cfg.run_mode == "lockstep":
             self._lockstep(ep)
@@ -128,6 +135,10 @@ class SimClient:
         self.extra.clear()
         while not self.stop.is_set():
             for answer in self.extra.release(self.link.answers()):
+                if isinstance(answer.msg, wire.ObsDropped):
+                    if self._dropped(answer.msg, in_flight, ep):
+                        in_flight = None  # re-observe now, not after obs_timeout_s
+                    continue
                 got = self._accept(answer, ep)
                 if got is None:
                     continue
@@ -167,6 +178,8 @@ class SimClient:
         while not self.stop.is_set():
             pending = self._observe(ep)
             msg = self._await(pending, ep)
+            if isinstance(msg, wire.ObsDropped):
+                continue  # the server gave up on it: observe again at once
             if msg is None:
                 if self.stop.is_set():
                     return
@@ -180,7 +193,9 @@ class SimClient:
                 if self._execute(action, ep, 0):
                     return
 
-    def _await(self, pending: _Pending, ep: EpisodeResult) -> wire.Actions | None:
+    def _await(self, pending: _Pending,
+               ep: EpisodeResult) -> wire.Actions | wire.ObsDropped | None:
+        """The answer to ``pending``, the server's drop notice for it, or None (timeout)."""
         deadline = time.perf_counter() + self.cfg.lockstep_timeout_s
         while not self.stop.is_set():
             left = deadline - time.perf_counter()
@@ -189,6 +204,10 @@ class SimClient:
             answer = self.link.wait_answer(min(left, 0.1))
             self._telemetry()
             if answer is None:
+                continue
+            if isinstance(answer.msg, wire.ObsDropped):
+                if self._dropped(answer.msg, pending, ep):
+                    return answer.msg
                 continue
             got = self._accept(answer, ep)
             if got is not None and got[1].obs_seq == pending.sent.seq:
@@ -261,6 +280,19 @@ class SimClient:
         if self.recorder is not None:
             self.recorder.answer(msg.obs_seq, self.total_steps, roundtrip, e2e, msg.actions)
         return pending, msg
+
+    def _dropped(self, msg: wire.ObsDropped, in_flight: _Pending | None,
+                 ep: EpisodeResult) -> bool:
+        """A server's drop notice: True (counted) if it names the observation in flight."""
+        if in_flight is None or msg.obs_seq != in_flight.sent.seq:
+            self.metrics.count("obs_dropped_ignored")
+            return False
+        self._pending.pop(msg.obs_seq, None)
+        ep.server_drops += 1
+        self.metrics.count(f"obs_dropped_by_server.{msg.reason}")
+        log.debug("server %s dropped obs %d (%s): observing again", msg.server_id, msg.obs_seq,
+                  msg.reason)
+        return True
 
     def _stale(self, answer: Answer) -> None:
         n = self.metrics.count("actions_stale")

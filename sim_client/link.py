@@ -4,7 +4,10 @@ Per observation the robot publishes one :class:`~sparc_stream.wire.RawFrame` per
 camera on ``sparc/<robot>/raw/<camera>`` (shared memory on one host), then one
 :class:`~sparc_stream.wire.Obs` with the same ``seq`` on ``sparc/<robot>/obs``;
 the edge encodes the frames and the server answers with
-:class:`~sparc_stream.wire.Actions` (``obs_seq = seq``) on ``sparc/<robot>/actions``.
+:class:`~sparc_stream.wire.Actions` (``obs_seq = seq``) on ``sparc/<robot>/actions``,
+or, when it gave up on that observation, with an
+:class:`~sparc_stream.wire.ObsDropped` on the same key; both come out of
+:meth:`RobotLink.answers` in arrival order.
 
 Sequence numbers grow over the whole life of the process, across episodes, so
 a late answer to an earlier episode's observation can never be taken for an
@@ -37,9 +40,9 @@ class StartupTimeout(RuntimeError):
 
 @dataclass(frozen=True)
 class Answer:
-    """An action chunk and when it arrived (``perf_counter`` seconds)."""
+    """An action chunk, or a drop notice, and when it arrived (``perf_counter`` seconds)."""
 
-    msg: wire.Actions
+    msg: wire.Actions | wire.ObsDropped
     received: float
 
 
@@ -116,7 +119,8 @@ class RobotLink:
             self._metrics.drop("inbox.actions", dropped)
 
     def answers(self) -> list[Answer]:
-        """Every chunk received since the last call, oldest first (never blocks)."""
+        """Every chunk and drop notice received since the last call, oldest first (never
+        blocks)."""
         return self._inbox.get_all()
 
     def wait_answer(self, timeout: float) -> Answer | None:

@@ -28,6 +28,7 @@ class EpisodeResult:
     timeouts: int = 0  # lockstep: re-published; realtime: gave up waiting for an answer
     dropped_actions: int = 0  # actions of a chunk for steps already executed
     stale_answers: int = 0  # chunks answering no observation of this episode
+    server_drops: int = 0  # observations in flight the server said it gave up on (re-observed)
     overruns: int = 0  # realtime ticks that ran longer than the control period
     interrupted: bool = False  # stopped (SIGINT/SIGTERM) before success or the horizon
     roundtrip_ms: list[float] = field(default_factory=list)

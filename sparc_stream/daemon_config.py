@@ -171,6 +171,10 @@ class ServerConfig:
     server_id: str = _opt("", "id sent with every action chunk (empty: <hostname>-<pid>)")
     max_obs_age_s: float = _opt(2.0, "drop an observation whose frames have not all arrived "
                                 "within this many seconds")
+    frames_overdue_s: float = _opt(0.25, "give up sooner on an observation whose frames have "
+                                   "not all arrived this many seconds after it, or three times "
+                                   "the slowest of the last 32 completions if longer (a frame "
+                                   "lost on the way), and tell the robot")
     refresh_interval_s: float = _opt(0.25, "while a camera stream is broken (gap, desync, "
                                      "corrupt frame), ask the edge for a refresh at most this "
                                      "often")
@@ -195,6 +199,7 @@ class ServerConfig:
         _check_common(self, "server")
         _check_codec(self)
         _positive("max_obs_age_s", self.max_obs_age_s)
+        _positive("frames_overdue_s", self.frames_overdue_s)
         _positive("refresh_interval_s", self.refresh_interval_s)
         _positive("max_frame_age_s", self.max_frame_age_s)
         if not 0 < self.max_image_side <= wire.MAX_IMAGE_SIDE:

@@ -66,7 +66,9 @@ class Observer:
             if len(self.raw) < MAX_CAPTURED:
                 self.raw[(msg.seq, msg.camera)] = msg.image
 
-    def _on_actions(self, msg: wire.Actions, key: keys.Key) -> None:
+    def _on_actions(self, msg: wire.Actions | wire.ObsDropped, key: keys.Key) -> None:
+        if not isinstance(msg, wire.Actions):
+            return  # a server's drop notice: no chunk to record
         with self._lock:
             if len(self.actions) < MAX_CAPTURED:
                 self.actions.append(msg)

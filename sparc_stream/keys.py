@@ -3,7 +3,7 @@
     sparc/<robot>/raw/<camera>      robot -> edge, same host (raw frames, shared memory)
     sparc/<robot>/obs               robot -> edge and server (seq, state, instruction)
     sparc/<robot>/frame/<camera>    edge -> server (encoded frames)
-    sparc/<robot>/actions           server -> robot (action chunks)
+    sparc/<robot>/actions           server -> robot (action chunks, drop notices)
     sparc/<robot>/control           server -> edge (refresh requests)
     sparc/<robot>/telemetry         all (counters and timings)
     sparc/<robot>/alive/<role>      liveliness tokens (sim, edge, server)

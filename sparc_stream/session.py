@@ -11,7 +11,8 @@
 * :data:`TOPICS` is the one table from a topic kind to the message it carries
   and its QoS. Frames, raw frames and observations are dropped under congestion
   (a stale frame is worth less than the next one); actions and control block
-  at real-time priority (losing a chunk or a refresh request stalls the robot).
+  at real-time priority (losing a chunk or a refresh request stalls the robot). The
+  actions key also carries the server's :class:`~sparc_stream.wire.ObsDropped` notices.
 * Raw frames go through Zenoh shared memory when both ends enable it
   (``zenoh.shm`` is in the 1.10.2 wheel): a sim and an edge on one host then
   pass a pointer instead of copying 49 KB per camera through TCP. Across hosts
@@ -210,7 +211,7 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
 
 @dataclass(frozen=True)
 class Topic:
-    message: type[wire.Message]
+    messages: tuple[type[wire.Message], ...]  # what may travel on it; anything else is refused
     congestion_control: zenoh.CongestionControl
     priority: zenoh.Priority
     express: bool  # send at once instead of batching with other messages
@@ -218,12 +219,12 @@ class Topic:
 
 _CC, _P = zenoh.CongestionControl, zenoh.Priority
 TOPICS: dict[str, Topic] = {
-    "raw": Topic(wire.RawFrame, _CC.DROP, _P.DATA_HIGH, express=True),
-    "obs": Topic(wire.Obs, _CC.DROP, _P.INTERACTIVE_HIGH, express=True),
-    "frame": Topic(wire.Frame, _CC.DROP, _P.INTERACTIVE_HIGH, express=True),
-    "actions": Topic(wire.Actions, _CC.BLOCK, _P.REAL_TIME, express=True),
-    "control": Topic(wire.Control, _CC.BLOCK, _P.REAL_TIME, express=True),
-    "telemetry": Topic(wire.Telemetry, _CC.DROP, _P.DATA_LOW, express=False),
+    "raw": Topic((wire.RawFrame,), _CC.DROP, _P.DATA_HIGH, express=True),
+    "obs": Topic((wire.Obs,), _CC.DROP, _P.INTERACTIVE_HIGH, express=True),
+    "frame": Topic((wire.Frame,), _CC.DROP, _P.INTERACTIVE_HIGH, express=True),
+    "actions": Topic((wire.Actions, wire.ObsDropped), _CC.BLOCK, _P.REAL_TIME, express=True),
+    "control": Topic((wire.Control,), _CC.BLOCK, _P.REAL_TIME, express=True),
+    "telemetry": Topic((wire.Telemetry,), _CC.DROP, _P.DATA_LOW, express=False),
 }
 
 
@@ -249,8 +250,9 @@ class MessagePublisher:
 
     def put(self, msg: wire.Message) -> int:
         """Send one message; return its size on the wire."""
-        if not isinstance(msg, self.topic.message):
-            raise TypeError(f"{self.key} carries {self.topic.message.__name__}, "
+        if not isinstance(msg, self.topic.messages):
+            raise TypeError(f"{self.key} carries "
+                            f"{' or '.join(m.__name__ for m in self.topic.messages)}, "
                             f"not {type(msg).__name__}")
         data = msg.to_bytes()
         self._pub.put(self._pool.wrap(data) if self._pool is not None else data)
@@ -333,7 +335,7 @@ def decode_sample(key: str, data: bytes, metrics: Metrics) -> tuple[wire.Message
         _reject(metrics, parsed.kind, "key", key, f"no messages travel on {parsed.kind!r} keys")
         return None
     try:
-        msg = wire.unpack(data, expect=topic.message)
+        msg = wire.unpack(data, expect=topic.messages)
         _check_key(msg, parsed)
     except wire.WireError as e:
         _reject(metrics, parsed.kind, e.reason, key, str(e))

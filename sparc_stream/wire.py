@@ -308,8 +308,10 @@ def _decode(data: bytes) -> Any:
     return body
 
 
-def unpack(data: bytes | bytearray | memoryview, expect: type[Message] | None = None) -> Message:
-    """Decode one message; ``expect`` pins its type (a frame topic only takes frames)."""
+def unpack(data: bytes | bytearray | memoryview,
+           expect: type[Message] | tuple[type[Message], ...] | None = None) -> Message:
+    """Decode one message; ``expect`` pins its type, or types (a frame topic only takes
+    frames; the actions topic takes chunks and drop notices)."""
     data = bytes(data)
     if len(data) > MAX_MESSAGE_BYTES:
         raise Oversized(f"message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
@@ -325,8 +327,10 @@ def unpack(data: bytes | bytearray | memoryview, expect: type[Message] | None = 
     cls = Message._registry.get(mtype) if isinstance(mtype, str) else None
     if cls is None:
         raise UnknownMessageType(f"unknown message type {mtype!r}")
-    if expect is not None and cls is not expect:
-        raise WrongMessageType(f"expected a {expect.TYPE!r} message, got {mtype!r}")
+    allowed = expect if isinstance(expect, tuple) else (expect,)
+    if expect is not None and cls not in allowed:
+        names = " or ".join(repr(c.TYPE) for c in allowed)
+        raise WrongMessageType(f"expected a {names} message, got {mtype!r}")
     return _build(cls, body)
 
 
@@ -476,6 +480,46 @@ class Actions(Message):
         _non_negative("actions.obs_seq", self.obs_seq)
         _action_rows("actions.actions", self.actions, 1)
         _non_negative("actions.max_committed", self.max_committed)
+
+
+# Why a server gave up on an observation (ObsDropped.reason), one tag per way it can.
+DROP_REASONS: tuple[str, ...] = (
+    "decode_failed",  # a frame of it did not decode (gap, state mismatch, corrupt, error)
+    "awaiting_refresh",  # a camera's stream is broken until its next refresh frame
+    "stale",  # its frames waited longer than the server's max age for the decoder
+    "stale_camera",  # a frame of it was captured too long before it (a frozen camera)
+    "model_mismatch",  # a frame of another codec, model or weights
+    "frames_overdue",  # its frames did not all arrive in time (lost on the way)
+    "obs_lost",  # its frames arrived, its obs message did not
+    "incomplete",  # a later observation completed first: this one never can
+    "timeout",  # nothing more arrived for it within the server's max age
+    "evicted",  # too many observations open at once
+    "superseded",  # a newer observation replaced it before the policy started on it
+    "refused",  # the obs message was refused on arrival (cameras, state, size)
+    "policy_error",  # the policy gave no actions for it
+)
+
+
+@dataclass(frozen=True, eq=False)
+class ObsDropped(Message):
+    """The server gave up on observation ``obs_seq`` (server -> robot, on the actions key).
+
+    Sent at most once per observation, instead of an answer that will never come: the
+    robot observes again at once rather than waiting out its timeout. Added after the
+    first golden bytes: a robot that predates it rejects it as an unknown type.
+    """
+
+    TYPE: ClassVar[str] = "dropped"
+    robot: str
+    obs_seq: int
+    reason: str
+    server_id: str
+
+    def validate(self) -> None:
+        _name_field("dropped.robot", self.robot)
+        _non_negative("dropped.obs_seq", self.obs_seq)
+        if self.reason not in DROP_REASONS:
+            raise FieldError(f"dropped.reason {self.reason!r} is not one of {DROP_REASONS}")
 
 
 CONTROL_KINDS: tuple[str, ...] = ("refresh",)

@@ -13,9 +13,21 @@ import threading
 import time
 
 import numpy as np
-from stream_fixtures import CAMERAS, ROBOT, Endpoints, local
+from stream_fixtures import (
+    CAMERAS,
+    ROBOT,
+    Daemon,
+    Endpoints,
+    Robot,
+    edge_heard_server,
+    local,
+    tiny_policy,
+    wait_for,
+)
 
 from codec.registry import make_decoder, make_encoder
+from edge.daemon import main as edge_main
+from server.daemon import main as server_main
 from sparc_stream import keys, session
 from sparc_stream.faults import FaultConfig
 from sparc_stream.relay import Relay
@@ -35,6 +47,69 @@ class RelayedEndpoints(Endpoints):
     def relay(self, faults: FaultConfig | None = None, directions=("up", "down")) -> Relay:
         return Relay(local(connect=(self.robot, self.edge)), local(listen=(self.relay_server,)),
                      faults, robot=ROBOT, directions=directions)
+
+
+class RelayedStream:
+    """``with RelayedStream(codec) as rs:`` robot, edge, relay and server up, the edge heard
+    from the server. ``restart_edge()`` and ``restart_relay()`` replace those mid-stream
+    (the relay's network path going down and up); ``rcs`` holds every daemon's exit code
+    once the block is left. ``rs.tap`` records the frames the edge sent."""
+
+    def __init__(self, codec: str, faults: FaultConfig | None = None,
+                 directions=("up", "down"), policy=None) -> None:
+        self.codec, self.faults, self.directions = codec, faults, directions
+        self.policy = policy if policy is not None else tiny_policy()
+        self.ep = RelayedEndpoints()
+        self.rcs: list[int | None] = []
+        self.relay_counters: dict[str, int] = {}
+
+    def __enter__(self) -> RelayedStream:
+        self._zs = session.open_session(local(listen=(self.ep.robot,)))
+        self.relay = self.ep.relay(self.faults, self.directions).__enter__()
+        self.robot, self.tap = Robot(self._zs), Tap(self._zs)
+        self.edge = self.start_edge()
+        self.server = Daemon(server_main, self.ep.server_config(self.codec), policy=self.policy)
+        try:
+            assert wait_for(lambda: self.robot.alive("edge") and self.robot.alive("server"),
+                            timeout=60)
+            assert wait_for(lambda: edge_heard_server(self.robot))
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def start_edge(self):
+        """An edge; anything with ``close() -> exit code`` (a subclass may run a process)."""
+        return Daemon(edge_main, self.ep.edge_config(self.codec))
+
+    def restart_edge(self) -> float:
+        """Stop the edge and start a new one at once; seconds until the robot sees it."""
+        t0 = time.perf_counter()
+        self.rcs.append(self.edge.close())
+        assert wait_for(lambda: not self.robot.alive("edge"), timeout=30)  # its token is gone
+        self.edge = self.start_edge()
+        assert wait_for(lambda: self.robot.alive("edge"), timeout=60)
+        return time.perf_counter() - t0
+
+    def restart_relay(self, down_s: float) -> None:
+        """Close the relay (both its sessions: the path between the sides is gone), and
+        open a new one on the same endpoints ``down_s`` later."""
+        self._keep_counters()
+        self.relay.__exit__(None, None, None)
+        time.sleep(down_s)
+        self.relay = self.ep.relay(self.faults, self.directions).__enter__()
+
+    def _keep_counters(self) -> None:
+        for k, v in self.relay.counters().items():
+            self.relay_counters[k] = self.relay_counters.get(k, 0) + v
+
+    def __exit__(self, *exc) -> None:
+        self.rcs += [self.server.close(), self.edge.close()]
+        self.tap.close()
+        self.robot.close()
+        self._keep_counters()
+        self.relay.__exit__(None, None, None)
+        self._zs.close()
 
 
 class Tap:

@@ -122,6 +122,7 @@ class Robot:
                      for c in CAMERAS}
         self._obs = session.MessagePublisher(zs, keys.obs(ROBOT), self.metrics)
         self.actions: dict[int, wire.Actions] = {}
+        self.dropped: dict[int, wire.ObsDropped] = {}  # the server's drop notices
         self.telemetry: dict[str, wire.Telemetry] = {}
         self._lock = threading.Lock()
         self._subs = [session.subscribe(zs, keys.actions(ROBOT), self._on_actions, self.metrics),
@@ -130,7 +131,7 @@ class Robot:
 
     def _on_actions(self, msg, key) -> None:
         with self._lock:
-            self.actions[msg.obs_seq] = msg
+            (self.actions if isinstance(msg, wire.Actions) else self.dropped)[msg.obs_seq] = msg
 
     def _on_telemetry(self, msg, key) -> None:
         with self._lock:
@@ -155,6 +156,10 @@ class Robot:
     def answered(self) -> dict[int, wire.Actions]:
         with self._lock:
             return dict(self.actions)
+
+    def told_dropped(self) -> dict[int, wire.ObsDropped]:
+        with self._lock:
+            return dict(self.dropped)
 
     def counters(self, role: str) -> dict[str, int]:
         with self._lock:

@@ -65,10 +65,10 @@ class Rig:
         self.daemon = ServerDaemon(self.cfg, self.zs, decoders, self.policy, self.metrics)
         self.stop = threading.Event()
         self.supervisor = Supervisor(self.stop)
-        self.controls, self.actions = Inbox(), Inbox()
+        self.controls, self.actions, self.dropped = Inbox(), Inbox(), Inbox()
         m = Metrics("test")
         self._subs = [session.subscribe(self.zs, keys.control(ROBOT), self.controls, m),
-                      session.subscribe(self.zs, keys.actions(ROBOT), self.actions, m)]
+                      session.subscribe(self.zs, keys.actions(ROBOT), self._on_actions, m)]
         self.obs_pub = MessagePublisher(self.zs, keys.obs(ROBOT))
         self.frame_pubs = {c: MessagePublisher(self.zs, keys.frame(ROBOT, c)) for c in CAMS}
         self.daemon.start(self.supervisor)
@@ -86,8 +86,15 @@ class Rig:
             frame, robot=ROBOT, camera=cam, obs_seq=obs_seq,
             capture_ns=capture_ns or time.time_ns()))
 
+    def _on_actions(self, msg, key) -> None:
+        (self.actions if isinstance(msg, wire.Actions) else self.dropped)(msg, key)
+
     def answered(self) -> list[int]:
         return [a.obs_seq for a in self.actions.all()]
+
+    def told_dropped(self) -> dict[int, str]:
+        """obs seq -> the reason of the server's drop notice for it."""
+        return {d.obs_seq: d.reason for d in self.dropped.all()}
 
     def close(self) -> None:
         self.supervisor.join()

@@ -48,7 +48,7 @@ class ServerUnderTest:
                 self.__exit__(None, None, None)
                 raise RuntimeError(f"the server did not come up (exit code {self.code})")
         self._sub = session.subscribe(self._zs, keys.actions(robot),
-                                      lambda msg, key: self.answers.append(msg), Metrics("test"))
+                                      self._on_actions, Metrics("test"))
         self._obs = MessagePublisher(self._zs, keys.obs(robot))
         self._frames = {c: MessagePublisher(self._zs, keys.frame(robot, c))
                         for c in self.cfg.cameras}
@@ -72,6 +72,10 @@ class ServerUnderTest:
                 return got[0]
             time.sleep(0.002)
         raise TimeoutError(f"no answer to observation {seq} within {timeout} s")
+
+    def _on_actions(self, msg, key) -> None:
+        if isinstance(msg, wire.Actions):  # drop notices answer nothing
+            self.answers.append(msg)
 
     def __exit__(self, *exc) -> None:
         if hasattr(self, "_sub"):

@@ -155,3 +155,45 @@ def test_a_reordered_older_obs_does_not_drop_a_newer_one():
     assert a.decoded(CAMS[1], 1, image(1), {}, now=0.0).obs.seq == 1
     assert a.decoded(CAMS[1], 2, image(2), {}, now=0.0).obs.seq == 2
     assert a.dropped["obs_incomplete"] == 0
+
+
+def test_every_observation_given_up_is_listed_with_its_reason():
+    a = Assembler(CAMS, max_age_s=1.0)
+    for seq in (1, 2, 3, 4):
+        a.add_obs(obs(seq), now=0.0)
+    a.failed(1)
+    a.failed(1)  # a second camera's failure: still one entry
+    a.failed(2, "stale_camera")
+    for cam in CAMS:
+        a.decoded(cam, 4, image(4), {}, now=0.1)  # completes: 3 can never complete
+    a.add_frame(CAMS[0], arrival(CAMS[0], 0, obs_seq=9, at=0.0))  # obs 9 never comes
+    a.add_obs(obs(5), now=0.2)
+    a.expire(now=1.5)
+    assert a.gave_up == [(1, "decode_failed"), (2, "stale_camera"), (3, "incomplete"),
+                         (5, "timeout"), (9, "obs_lost")]
+    assert all(reason in wire.DROP_REASONS for _, reason in a.gave_up)
+
+
+def test_frames_overdue_follow_the_servers_own_pace():
+    a = Assembler(CAMS, max_age_s=2.0, frames_overdue_s=0.25)
+    a.add_obs(obs(1), now=0.0)
+    a.expire(now=1.0)
+    assert a.overdue_s() == 2.0 and not a.gave_up  # nothing completed yet: no pace known
+    for cam in CAMS:
+        a.decoded(cam, 1, image(1), {}, now=1.05)  # 1.05 s after its obs: the first is slow
+    assert a.overdue_s() == 2.0  # capped at max_age_s
+    a = Assembler(CAMS, max_age_s=2.0, frames_overdue_s=0.25)
+    a.add_obs(obs(1), now=0.0)
+    for cam in CAMS:
+        a.decoded(cam, 1, image(1), {}, now=0.02)
+    assert a.overdue_s() == 0.25  # the floor, over 3 x 20 ms
+    a.add_obs(obs(2), now=1.0)
+    a.decoded(CAMS[0], 2, image(2), {}, now=1.01)  # the other camera's frame was lost
+    a.expire(now=1.2)
+    assert not a.gave_up
+    a.expire(now=1.26)
+    assert a.gave_up == [(2, "frames_overdue")] and a.dropped["obs_frames_overdue"] == 1
+    a.add_obs(obs(3), now=2.0)
+    for cam in CAMS:
+        a.decoded(cam, 3, image(3), {}, now=2.2)  # a slower edge: 200 ms per observation
+    assert abs(a.overdue_s() - 0.6) < 1e-9  # three times the slowest recent completion

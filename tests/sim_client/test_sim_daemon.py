@@ -7,6 +7,7 @@ import pathlib
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -48,10 +49,14 @@ class RecordingEnv:
 
 class Responder:
     """A scripted server: answers each complete observation (obs + every raw frame) with a
-    chunk whose row i is ``[i / 100, 0, ..., 0, +1]``; ignores the first ``ignore`` ones."""
+    chunk whose row i is ``[i / 100, 0, ..., 0, +1]``; ignores the first ``ignore`` ones and
+    tells the robot it dropped the first ``drop`` after those (each notice preceded by one
+    for an observation the robot never sent, which it must ignore)."""
 
-    def __init__(self, zs, chunk: int, ignore: int = 0, max_committed: int = 0):
+    def __init__(self, zs, chunk: int, ignore: int = 0, max_committed: int = 0, drop: int = 0):
         self.chunk, self.ignore, self.max_committed = chunk, ignore, max_committed
+        self.drop = drop
+        self.arrived: dict[int, float] = {}  # obs seq -> perf_counter when complete here
         self.metrics = Metrics("responder")
         self.obs: list[wire.Obs] = []
         self.raw: dict[int, dict[str, wire.RawFrame]] = {}
@@ -71,10 +76,19 @@ class Responder:
             done = [o for o in self.obs if len(self.raw.get(o.seq, {})) == len(o.cameras)
                     and o.seq not in self._answered]
             self._answered.update(o.seq for o in done)
+            self.arrived.update((o.seq, time.perf_counter()) for o in done)
             skip = {o.seq for o in done[:self.ignore]}
             self.ignore = max(0, self.ignore - len(done))
+            dropped = {o.seq for o in done if o.seq not in skip}
+            dropped = set(sorted(dropped)[:self.drop])
+            self.drop -= len(dropped)
         for o in done:
             if o.seq in skip:
+                continue
+            if o.seq in dropped:
+                for seq in (1, o.seq):  # 1: never sent (seqs start at the clock in µs)
+                    self._pub.put(wire.ObsDropped(robot=ROBOT, obs_seq=seq,
+                                                  reason="frames_overdue", server_id="scripted"))
                 continue
             actions = np.zeros((self.chunk, 7), np.float32)
             actions[:, 0] = np.arange(self.chunk) / 100
@@ -100,7 +114,7 @@ def env():
     e.close()
 
 
-def run_sim(env, tmp_path, chunk=None, ignore=0, max_committed=0, **overrides):
+def run_sim(env, tmp_path, chunk=None, ignore=0, max_committed=0, drop=0, **overrides):
     from sim_client.daemon import main
 
     ep = session.loopback()
@@ -109,7 +123,7 @@ def run_sim(env, tmp_path, chunk=None, ignore=0, max_committed=0, **overrides):
                     zenoh=local(connect=(ep,)), **overrides)
     rec = RecordingEnv(env)
     with open_session(local(listen=(ep,))) as zs:
-        responder = Responder(zs, chunk, ignore, max_committed) if chunk else None
+        responder = Responder(zs, chunk, ignore, max_committed, drop) if chunk else None
         try:
             rc = main(cfg, env=rec)
         finally:
@@ -144,6 +158,34 @@ def test_lockstep_executes_the_first_half_of_each_chunk_and_republishes_on_timeo
     assert all(r["server"] == {"policy_ms": 1.0} for r in report["observations"])
     assert report["telemetry"]["counters"]["lockstep_timeouts"] == 1
     assert (tmp_path / "sim.rrd").stat().st_size > 4 * SIZE * SIZE * 3  # frames were recorded
+
+
+def reobserve_after(responder: Responder) -> float:
+    """Seconds from the dropped observation reaching the responder to the next one."""
+    first, second = sorted(responder.arrived)[:2]
+    return responder.arrived[second] - responder.arrived[first]
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_drop_notice_makes_the_robot_observe_again_at_once(env, tmp_path, mode):
+    """The server says it gave up on the observation in flight: the robot observes again
+    at once, far inside its timeout (10 s here), and counts it; the notice for an
+    observation it never sent is ignored."""
+    rc, report, _, responder = run_sim(
+        env, tmp_path, chunk=8, drop=1, run_mode=mode, horizon=16, control_freq=20.0,
+        lockstep_timeout_s=10.0, obs_timeout_s=10.0)
+    assert rc == 0
+    (ep,) = report["episodes"]
+    assert ep["steps"] == 12 and ep["timeouts"] == 0 and ep["server_drops"] == 1
+    assert ep["observations"] == ep["chunks"] + 1
+    counters = report["telemetry"]["counters"]
+    assert counters["obs_dropped_by_server.frames_overdue"] == 1
+    assert counters["obs_dropped_ignored"] == 1
+    wait = reobserve_after(responder)
+    print(f"\n{mode}: next observation {wait * 1e3:.0f} ms after the dropped one")
+    assert wait < 1.0, wait  # a render and a publish; waiting out the timeout would be 10 s
+    assert ep["wall_s"] < 8.0
 
 
 @pytest.mark.sim
@@ -189,8 +231,6 @@ def test_realtime_plays_a_late_first_chunk_from_its_first_row(env, tmp_path):
     assert ep["stalls_before_first_chunk"] >= 4
     played = [round(float(a[0]) * 100) for a in executed if a[1] == 0.5]
     assert played and played[:4] == list(range(min(4, len(played))))
-
-
 
 
 @pytest.mark.sim

@@ -35,6 +35,8 @@ SAMPLES: dict[type[wire.Message], wire.Message] = {
                                timings={"policy_ms": 2.0}, server_id="s1"),
     wire.Control: wire.Control(robot="robot0", camera="", kind="refresh", reason="gap",
                                last_good_seq=-1),
+    wire.ObsDropped: wire.ObsDropped(robot="robot0", obs_seq=1, reason="decode_failed",
+                                     server_id="s1"),
     wire.Telemetry: wire.Telemetry(source="edge:robot0", counters={"sent.frame": 3},
                                    timings={"encode_ms.p50": 1.0}, ts=1.5),
 }

@@ -177,7 +177,7 @@ def test_publishers_apply_their_topics_qos(peers):
 def test_a_publisher_refuses_another_topics_message(peers):
     a, _ = peers
     with session.MessagePublisher(a, keys.actions(ROBOT)) as pub:
-        with pytest.raises(TypeError, match="carries Actions, not Obs"):
+        with pytest.raises(TypeError, match="carries Actions or ObsDropped, not Obs"):
             pub.put(messages()["obs"][1])
 
 

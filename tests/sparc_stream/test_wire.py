@@ -32,6 +32,8 @@ def samples() -> dict[str, wire.Message]:
                                 max_committed=10),
         "control": wire.Control(robot="robot0", camera="agentview", kind="refresh", reason="gap",
                                 last_good_seq=5),
+        "dropped": wire.ObsDropped(robot="robot0", obs_seq=7, reason="frames_overdue",
+                                   server_id="gpu0-1"),
         "telemetry": wire.Telemetry(source="edge:robot0", counters={"frames": 3, "rejected": 0},
                                     timings={"encode_ms.p50": 4.0}, ts=1700000000.25),
     }
@@ -73,6 +75,11 @@ GOLDEN = {
     "control": (
         "87a17601a174a7636f6e74726f6ca5726f626f74a6726f626f7430a663616d657261a96167656e7476696577"
         "a46b696e64a772656672657368a6726561736f6ea3676170ad6c6173745f676f6f645f73657105"
+    ),
+    # Added after the first golden bytes; a robot that predates it rejects it by type.
+    "dropped": (
+        "86a17601a174a764726f70706564a5726f626f74a6726f626f7430a76f62735f73657107a6726561736f6eae66"
+        "72616d65735f6f766572647565a97365727665725f6964a6677075302d31"
     ),
     "telemetry": (
         "86a17601a174a974656c656d65747279a6736f75726365ab656467653a726f626f7430a8636f756e74657273"
@@ -458,6 +465,9 @@ def test_bool_arrays_hold_only_zero_and_one():
     ("raw", {"camera": "cam#1"}, "forbidden"),
     ("actions", {"obs_seq": -3}, "negative"),
     ("control", {"kind": "reboot"}, "control.kind"),
+    ("dropped", {"reason": "bored"}, "dropped.reason"),
+    ("dropped", {"obs_seq": -1}, "negative"),
+    ("dropped", {"robot": "robot/1"}, "forbidden"),
     ("control", {"last_good_seq": -2}, "below -1"),
     ("telemetry", {"counters": {"x": -1}}, "negative"),
 ])
@@ -469,6 +479,28 @@ def test_value_checks(kind, changes, match):
     body.update({k: list(v) if isinstance(v, tuple) else v for k, v in changes.items()})
     with pytest.raises(wire.FieldError, match=match):
         wire.unpack(packed(body))
+
+
+def test_the_actions_topic_takes_chunks_and_drop_notices_and_nothing_else():
+    both = (wire.Actions, wire.ObsDropped)
+    for kind in ("actions", "dropped"):
+        msg = samples()[kind]
+        back = wire.unpack(msg.to_bytes(), expect=both)
+        assert back == msg and type(back) is type(msg)
+    with pytest.raises(wire.WrongMessageType, match="'actions' or 'dropped' message, got 'obs'"):
+        wire.unpack(samples()["obs"].to_bytes(), expect=both)
+    with pytest.raises(wire.WrongMessageType, match="expected a 'actions' message"):
+        wire.unpack(samples()["dropped"].to_bytes(), expect=wire.Actions)
+
+
+def test_a_build_without_drop_notices_rejects_one_by_its_type(monkeypatch):
+    """What a robot that predates ObsDropped does with one: a typed rejection (counted as
+    ``rejected.actions.type`` by the subscriber), not a crash."""
+    registry = {t: c for t, c in wire.Message._registry.items() if t != "dropped"}
+    monkeypatch.setattr(wire.Message, "_registry", registry)
+    with pytest.raises(wire.UnknownMessageType, match="'dropped'") as e:
+        wire.unpack(bytes.fromhex(GOLDEN["dropped"]), expect=wire.Actions)
+    assert e.value.reason == "type"
 
 
 def test_control_for_every_camera_and_no_good_seq():
