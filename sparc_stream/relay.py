@@ -20,6 +20,9 @@ that drops, duplicates, reorders, delays and corrupts them at the seeded rates o
 ``--kinds`` the topics), and sends them through a link of ``--up-kbit`` /
 ``--down-kbit`` with a tail-drop queue of ``--queue-bytes`` (a constrained
 uplink: a stream that does not fit queues, then loses messages at the bound).
+:meth:`Relay.partition` cuts the link both ways until it is called again: every
+message is dropped (``up.partitioned.frame``, ...) while liveliness tokens stay, as
+in a network outage shorter than Zenoh's lease (tests of a partition use it).
 What it did is counted per kind (``up.dropped.frame``, ``up.overflow.frame``,
 ``up.bytes.frame``, ``down.forwarded.actions``, ...), logged every
 ``--stats-period-s`` and at exit, and with ``--stats-json`` written to a file as often
@@ -83,6 +86,7 @@ class Relay:
         self._lock = threading.Lock()
         self._shapers: dict[str, Shaper] = {}
         self._undeclare: list = []
+        self._cut = threading.Event()  # set: the link is partitioned, nothing goes through
 
     def __enter__(self) -> Relay:
         try:
@@ -94,7 +98,7 @@ class Relay:
                 self._shapers[direction] = shaper
                 for kind in kinds:
                     self._undeclare.append(self._sessions[src].declare_subscriber(
-                        keys.of_kind(self.robot, kind), self._receiver(shaper),
+                        keys.of_kind(self.robot, kind), self._receiver(shaper, direction),
                         allowed_origin=_REMOTE))
             # Tokens last: a daemon that sees the other side's token finds the data path up.
             for src, dst in (("edge", "server"), ("server", "edge")):
@@ -127,6 +131,12 @@ class Relay:
     def counters(self) -> dict[str, int]:
         return self.metrics.counters()
 
+    def partition(self, cut: bool) -> None:
+        """Cut the link both ways (``True``), or heal it (``False``)."""
+        (self._cut.set if cut else self._cut.clear)()
+        self.metrics.count("partitions" if cut else "partitions_healed")
+        log.warning("relay: link %s", "cut" if cut else "healed")
+
     def stats(self) -> dict:
         """The counters, the timing series' percentiles (``up.queue_ms``) and the rates."""
         return {"counters": self.counters(), "timings": self.metrics.summary(),
@@ -135,12 +145,15 @@ class Relay:
 
     # ------------------------------------------------------------------ data
 
-    def _receiver(self, shaper: Shaper):
+    def _receiver(self, shaper: Shaper, direction: str):
         def callback(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             kind = kind_of(key)
             if kind is None:  # our subscriptions only match SPARC keys; a bad name is refused
                 self.metrics.reject("relay", "key")
+                return
+            if self._cut.is_set():
+                self.metrics.count(f"{direction}.partitioned.{kind}")
                 return
             shaper.offer(key, kind, sample.payload.to_bytes())
         return callback

@@ -44,6 +44,9 @@ class RelayedEndpoints(Endpoints):
         cfg.zenoh = local(connect=(self.relay_server,))
         return cfg
 
+    def robot_config(self):
+        return local(listen=(self.robot,))
+
     def relay(self, faults: FaultConfig | None = None, directions=("up", "down")) -> Relay:
         return Relay(local(connect=(self.robot, self.edge)), local(listen=(self.relay_server,)),
                      faults, robot=ROBOT, directions=directions)
@@ -56,16 +59,18 @@ class RelayedStream:
     once the block is left. ``rs.tap`` records the frames the edge sent."""
 
     def __init__(self, codec: str, faults: FaultConfig | None = None,
-                 directions=("up", "down"), policy=None) -> None:
+                 directions=("up", "down"), policy=None, endpoints=None) -> None:
         self.codec, self.faults, self.directions = codec, faults, directions
         self.policy = policy if policy is not None else tiny_policy()
-        self.ep = RelayedEndpoints()
+        # Anything with the configs and a relay(faults, directions) context of its own.
+        self.ep = endpoints if endpoints is not None else RelayedEndpoints()
         self.rcs: list[int | None] = []
         self.relay_counters: dict[str, int] = {}
 
     def __enter__(self) -> RelayedStream:
-        self._zs = session.open_session(local(listen=(self.ep.robot,)))
+        # The network first: a router's clients cannot open their sessions without it.
         self.relay = self.ep.relay(self.faults, self.directions).__enter__()
+        self._zs = session.open_session(self.ep.robot_config())
         self.robot, self.tap = Robot(self._zs), Tap(self._zs)
         self.edge = self.start_edge()
         self.server = Daemon(server_main, self.ep.server_config(self.codec), policy=self.policy)
