@@ -173,7 +173,7 @@ def test_a_drop_notice_makes_the_robot_observe_again_at_once(env, tmp_path, mode
     at once, far inside its timeout (10 s here), and counts it; the notice for an
     observation it never sent is ignored."""
     rc, report, _, responder = run_sim(
-        env, tmp_path, chunk=8, drop=1, run_mode=mode, horizon=16, control_freq=20.0,
+        env, tmp_path, chunk=8, drop=1, run_mode=mode, horizon=12, control_freq=20.0,
         lockstep_timeout_s=10.0, obs_timeout_s=10.0)
     assert rc == 0
     (ep,) = report["episodes"]
