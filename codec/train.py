@@ -259,7 +259,7 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
             init_from = _init_backbone(None, started)
     elif cfg.init:
         init_from = _init_backbone(model, cfg.init)
-    t0 = time.time()
+    t0, wall0 = time.time(), (history[-1].get("wall_s", 0.0) if history else 0.0)
     if step == 0:  # the curve against steps starts from what training starts from
         ev = evaluate(model, val, cfg.distortion_size)
         history.append({"step": 0, **{f"val_{k}": v for k, v in ev.items()}, "wall_s": 0.0})
@@ -280,7 +280,7 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             ev = evaluate(model, val, cfg.distortion_size)
             history.append({"step": step, **stats, **{f"val_{k}": v for k, v in ev.items()},
-                            "wall_s": time.time() - t0})
+                            "wall_s": wall0 + time.time() - t0})
             log.info("step %d: held-out %s", step,
                      ", ".join(f"{k} {v:.4f}" for k, v in ev.items()))
             _save_checkpoint(out, model, opt, step, cfg, history)
@@ -293,13 +293,16 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
         model.update()
         manifest = {
             # A fine-tune names what it started from: its steps come on top of those.
+            # Its own lambda and distortion side tell the rungs of one ladder apart.
             "model_id": (f"{init_from['model_id']}-ft{step}" if init_from is not None
-                         else f"hyperprior-N{cfg.N}M{cfg.M}-l{cfg.lmbda:g}-s{step}"),
+                         else f"hyperprior-N{cfg.N}M{cfg.M}-s{step}") + f"-l{cfg.lmbda:g}"
+            + (f"-d{cfg.distortion_size}" if cfg.distortion_size else ""),
             "trained": True, "stage": "backbone",
             "how": {"command": "sparc train codec --stage backbone", **asdict(cfg)},
             "frames": {"train": int(len(train)), "held_out": int(len(val)),
                        "size": list(frames.shape[1:3])},
             "held_out_estimate": final, "wall_s_this_run": time.time() - t0,
+            "wall_s": wall0 + time.time() - t0,  # every run of it, resumes included
             # the held-out curve against steps, to see whether training has converged
             "held_out_curve": [{k: v for k, v in h.items() if k == "step" or k == "wall_s"
                                 or k.startswith("val_")} for h in history],

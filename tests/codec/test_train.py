@@ -74,13 +74,16 @@ def test_training_can_start_from_a_zoo_backbone(tmp_path):
     assert tuned.weights_hash == first.weights_hash
     assert tuned.manifest["init"] == {"model": start, "model_id": first.model_id,
                                       "weights_hash": first.weights_hash}
-    assert tuned.model_id == f"{first.model_id}-ft2"
+    assert tuned.model_id == f"{first.model_id}-ft2-l0.004"
     # Resumed without --init (a resume ignores it), it still names what it started from.
     cfg.steps, cfg.resume, cfg.init = 3, True, ""
     train_backbone(cfg)
     resumed = load(cfg.ship)
     assert resumed.manifest["init"]["weights_hash"] == first.weights_hash
-    assert resumed.model_id == f"{first.model_id}-ft3"
+    assert resumed.model_id == f"{first.model_id}-ft3-l0.004"
+    curve = resumed.manifest["held_out_curve"]  # wall time adds up over the resume
+    assert curve[-1]["wall_s"] >= curve[-2]["wall_s"] > 0
+    assert resumed.manifest["wall_s"] >= curve[-1]["wall_s"]
     wider = BackboneTrainConfig(out=str(tmp_path / "c"), steps=1, init=start,
                                 **{**base, "N": 16})
     with pytest.raises(ConfigError, match="does not fit N=16"):
