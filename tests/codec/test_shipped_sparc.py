@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from codec.learned import HyperpriorEncoder, SparcDecoder, SparcEncoder
+from codec.learned import HyperpriorDecoder, HyperpriorEncoder, SparcDecoder, SparcEncoder
 from codec.zoo import load
 
 FRAME = pathlib.Path(__file__).parent.parent / "data" / "pickplacecan_agentview.png"
@@ -37,9 +37,13 @@ def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame):
     np.testing.assert_array_equal(decoded, own)
 
 
-@pytest.mark.parametrize("name, base", [("sparc-temporal-q3", "sparc-q3"),
-                                        ("temporal", "hyperprior")])
-def test_the_temporal_prior_codes_a_repeated_frame_for_far_fewer_bytes(frame, name, base):
+# The ladder rungs trained at a low rate already code z in few bits, which is most of
+# what the first prior saved: their repeated frame costs about 2/3 of the base's.
+@pytest.mark.parametrize("name, base, ratio", [("sparc-temporal-q3", "sparc-q3", 0.6),
+                                               ("temporal", "hyperprior", 0.6),
+                                               ("temporal-q1", "hyperprior-q1", 0.75),
+                                               ("temporal-q2", "hyperprior-q2", 0.75)])
+def test_the_temporal_prior_codes_a_repeated_frame_for_fewer_bytes(frame, name, base, ratio):
     """A static scene: the second frame is predicted from the first, decoded exactly
     as its base model decodes it; a refresh costs what the base model's frame costs."""
     model, plain = load(name), load(base)
@@ -51,7 +55,22 @@ def test_the_temporal_prior_codes_a_repeated_frame_for_far_fewer_bytes(frame, na
     first, second = enc.encode(frame, state), enc.encode(frame, state)
     base_first, base_second = base_enc.encode(frame, state), base_enc.encode(frame, state)
     assert first.latent_bytes == base_first.latent_bytes  # a refresh codes without the prior
-    assert second.latent_bytes < 0.6 * base_second.latent_bytes, (second.latent_bytes,
+    assert second.latent_bytes < ratio * base_second.latent_bytes, (second.latent_bytes,
                                                                   base_second.latent_bytes)
     for f, g in ((first, base_first), (second, base_second)):
         np.testing.assert_array_equal(dec.decode(f, state), base_dec.decode(g, state))
+
+
+def test_the_backbone_ladder_is_ordered_by_rate(frame):
+    """q1 the lowest rate: each rung codes the committed frame in fewer bytes than the one
+    above it, and the lower rungs still draw the frame (PSNR at the policy's 64²)."""
+    sizes, psnr64 = [], []
+    for name in ("hyperprior-q1", "hyperprior-q2", "hyperprior"):
+        loaded = load(name)
+        coded = HyperpriorEncoder(loaded, camera="agentview").encode(frame)
+        image = HyperpriorDecoder(loaded, camera="agentview").decode(coded).astype(np.float64)
+        small = [x.reshape(64, 2, 64, 2, 3).mean((1, 3)) for x in (image, frame.astype(float))]
+        psnr64.append(10 * np.log10(255.0**2 / np.mean((small[0] - small[1]) ** 2)))
+        sizes.append(coded.latent_bytes)
+    assert sizes[0] < sizes[1] < sizes[2], sizes
+    assert min(psnr64) > 22.0, psnr64
