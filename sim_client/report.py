@@ -254,6 +254,7 @@ class Report:
         self.points: list[Point] = []
         self.raws: dict[str, dict[str, Raw]] = {}  # sweep -> task -> its raw-image row
         self.plots: dict[str, pathlib.Path] = {}  # task -> png, once written
+        self.curves: list[Source] = []  # backbone manifests with a held-out curve
 
     @property
     def tables(self) -> list[Table]:
@@ -300,6 +301,8 @@ class Report:
         self.section("Codec latency per component (paper Table 2)", self.latency)
         self.section("Real time against lockstep", self.realtime)
         self.section("Offline rate-distortion", self.rate_distortion)
+        self.section("SPARC ablations (paper App. B)", self.ablations)
+        self.section("Backbone ladder: held-out curve against training steps", self.backbones)
         self.section("Scripted experts", self.experts)
         return self
 
@@ -597,6 +600,76 @@ class Report:
         keys = list(src.items(*path))
         return computed("mean", *(src.fig(*path, k, fmt=fmt) for k in keys), fmt=fmt)
 
+    def ablations(self) -> list[str | Table]:
+        return self.guarded(self.ablation_table)
+
+    def ablation_table(self) -> list[str | Table]:
+        src = self.load("ablations/ablations.json")
+        rows = [[(src.fig("models", i, "model"),), (src.fig("models", i, "weights_hash"),),
+                 *self.rd_cells(src, ("models", i)),
+                 (self.mean_of(src, ("models", i, "mask_ratio_per_camera"), ".2f"),),
+                 (src.opt("models", i, "observations"),)]
+                for i in range(len(src.rows("models")))]
+        return ["Each model as `--model` named it (the ablations' ids repeat: the weights "
+                "hash tells them apart), offline as in the rate-distortion tables above, "
+                "without the temporal prior.",
+                Table(["model", "weights", "bpp", "PSNR dB", "action distortion",
+                       "chunk MSE", "mask ratio", "observations"], rows),
+                self.commands([src])]
+
+    def backbones(self) -> list[str | Table]:
+        return self.guarded(self.backbone_table)
+
+    def backbone_table(self) -> list[str | Table]:
+        rels = self.glob("backbone/*.json")
+        if not rels:
+            raise NotMeasured(f"{self.shown}/backbone/*.json: none")
+        rows, sources = [], []
+        for rel in rels:
+            src = self.load(rel)
+            src.rows("held_out_curve")
+            last = ("held_out_curve", -1)
+            side = src.get("how", "distortion_size") if src.has("how", "distortion_size") else 0
+            rows.append([(src.name(),), (src.fig("how", "lmbda", fmt="g"),),
+                         (src.fig("how", "distortion_size"),) if side else ("full",),
+                         (src.fig(*last, "step"),), (src.opt("wall_s_this_run", fmt=".0f"),),
+                         (src.fig(*last, "val_bpp", fmt=".4f"),),
+                         (src.fig(*last, "val_psnr", fmt=".2f"),),
+                         (src.opt(*last, f"val_psnr_{side}", fmt=".2f") if side else None,)])
+            sources.append(src)
+        self.curves = sources
+        return ["Each point's zoo manifest: its trainer's held-out figures (estimated bpp, "
+                "PSNR of the full frame, and PSNR at the side its distortion is measured "
+                "at) at its last step; the plot shows them at every checkpoint. "
+                "`distortion side`: "
+                "frames area-averaged to that side before the MSE (the policy's input).",
+                Table(["manifest", "λ", "distortion side", "steps", "wall s", "bpp", "PSNR",
+                       "PSNR at side"], rows),
+                "![backbone ladder: held-out curve against steps]({plot:backbone_curve})",
+                self.commands(sources)]
+
+    def write_backbone_plot(self, directory: pathlib.Path, plt) -> None:
+        fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+        for src in self.curves:
+            curve = src.get("held_out_curve")
+            side = src.get("how").get("distortion_size") or 0
+            steps = [c["step"] for c in curve]
+            label = pathlib.PurePosixPath(src.rel).stem
+            left.plot(steps, [c["val_bpp"] for c in curve], "o-", label=label)
+            key = f"val_psnr_{side}" if side else "val_psnr"
+            right.plot(steps, [c.get(key, c["val_psnr"]) for c in curve], "o-",
+                       label=f"{label} ({f'at {side}²' if side else 'full size'})")
+        left.set(xlabel="training step", ylabel="held-out bpp (estimated)", yscale="log")
+        right.set(xlabel="training step", ylabel="held-out PSNR, dB")
+        for ax in (left, right):
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        path = directory / "backbone_curve.png"
+        fig.savefig(path, dpi=110, metadata={"Software": None})
+        plt.close(fig)
+        self.plots["backbone_curve"] = path
+
     def experts(self) -> list[str | Table]:
         return self.guarded(self.experts_table)
 
@@ -656,6 +729,8 @@ class Report:
         from server.codec_eval import _bpp_tick  # plain bpp ticks, as eval-codec's plot has
 
         directory.mkdir(parents=True, exist_ok=True)
+        if self.curves:
+            self.write_backbone_plot(directory, plt)
         sweeps = list(dict.fromkeys(p.sweep for p in self.points))
         styles = ["o-", "s--", "^:", "D-."]
         for task in dict.fromkeys(p.task for p in self.points):

@@ -97,16 +97,18 @@ def test_every_number_of_the_committed_report_comes_from_a_json_file(tmp_path):
     assert assert_traced(report, text, RESULTS) > 400
     for title in ("Closed-loop success against bpp", "bpp to reach 95% of raw-image success",
                   "Codec latency per component", "Real time against lockstep",
-                  "Offline rate-distortion", "Scripted experts"):
+                  "Offline rate-distortion", "SPARC ablations (paper App. B)",
+                  "Backbone ladder: held-out curve against training steps", "Scripted experts"):
         assert f"## {title}" in text
     assert "not measured" not in text
     assert "results/sweep_shipped/sweep.json" in text
     # bench_codec.json carries no argv: its command comes from results/README.md's table
     assert "sparc bench codec --frames data/demos_lift.hdf5" in text
     plots = sorted(p.name for p in (tmp_path / "results").iterdir())
-    assert plots == ["success_vs_bpp_lift.png", "success_vs_bpp_pickplacecan.png",
-                     "success_vs_bpp_stack.png"]
+    assert plots == ["backbone_curve.png", "success_vs_bpp_lift.png",
+                     "success_vs_bpp_pickplacecan.png", "success_vs_bpp_stack.png"]
     assert "](results/success_vs_bpp_lift.png)" in text
+    assert "](results/backbone_curve.png)" in text
 
 
 def test_the_check_fails_on_a_typed_or_a_misread_figure():
