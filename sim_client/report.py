@@ -543,8 +543,8 @@ class Report:
     def rd_tables(self, rel: str) -> list[str | Table]:
         src = self.load(rel)
         models = src.rows("models")
-        head = ["codec", "model id", "family", "bpp", "PSNR dB", "action distortion",
-                "chunk MSE", "mask ratio", "observations"]
+        head = ["codec", "model id", "family", "bpp", "PSNR dB", "PSNR at policy side",
+                "action distortion", "chunk MSE", "mask ratio", "observations"]
         rows = [[(self.rd_label(src, i),), (src.opt("models", i, "model_id"),),
                  (self.rd_family(src, i),),
                  *self.rd_cells(src, ("models", i)),
@@ -554,7 +554,9 @@ class Report:
             f"### `{src.shown}`",
             "bpp: the coded image's bits per pixel, mean over cameras; action distortion: "
             "the policy's action loss on decoded frames less that on raw frames; chunk MSE: "
-            "the chunk inferred from decoded frames against the one from raw frames.",
+            "the chunk inferred from decoded frames against the one from raw frames; PSNR "
+            "at policy side: both frames area-averaged to the policy's input side (64²), "
+            "– where the file does not record it.",
             Table(head, rows)]
         per_task = [(i, task) for i in range(len(models)) if src.has("models", i, "per_task")
                     for task in src.items("models", i, "per_task")]
@@ -564,7 +566,8 @@ class Report:
                           (src.opt("models", i, "per_task", task, "observations"),)]
                          for i, task in sorted(per_task, key=lambda it: it[1])]
             blocks += ["Per task:", Table(["task", "codec", "bpp", "PSNR dB",
-                                           "action distortion", "chunk MSE", "observations"],
+                                           "PSNR at policy side", "action distortion",
+                                           "chunk MSE", "observations"],
                                           task_rows)]
         return [*blocks, self.commands([src])]
 
@@ -589,6 +592,7 @@ class Report:
         psnr = (src.opt(*base, "psnr", fmt=".2f") if src.has(*base, "psnr")
                 else self.mean_of(src, (*base, "psnr_per_camera"), ".2f"))
         return [(src.opt(*base, "bpp", fmt=".4f"),), (psnr,),
+                (src.opt(*base, "psnr_policy_input", fmt=".2f"),),
                 (src.opt(*base, "action_distortion", fmt="+.4f"),),
                 (src.opt(*base, "chunk_mse", fmt=".5f"),)]
 
@@ -613,8 +617,8 @@ class Report:
         return ["Each model as `--model` named it (the ablations' ids repeat: the weights "
                 "hash tells them apart), offline as in the rate-distortion tables above, "
                 "without the temporal prior.",
-                Table(["model", "weights", "bpp", "PSNR dB", "action distortion",
-                       "chunk MSE", "mask ratio", "observations"], rows),
+                Table(["model", "weights", "bpp", "PSNR dB", "PSNR at policy side",
+                       "action distortion", "chunk MSE", "mask ratio", "observations"], rows),
                 self.commands([src])]
 
     def backbones(self) -> list[str | Table]:

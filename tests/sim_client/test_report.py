@@ -157,7 +157,7 @@ def test_new_rd_format_per_task_and_computed_intervals_trace(tmp_path):
     assert assert_traced(report, text, root) > 20
     ops = {f.op for t in report.tables for i in range(len(t.rows)) for f in t.figures(i)}
     assert {"wilson_lo", "wilson_hi", "ratio", "mean"} <= ops
-    assert "| lift | jpeg:quality=5 | 0.4000 | 30.10 | +0.0020 | 0.00100 | 3 |" in text
+    assert "| lift | jpeg:quality=5 | 0.4000 | 30.10 | – | +0.0020 | 0.00100 | 3 |" in text
     # 0.95 x 0.9: sparc reaches it at 0.09 (sparc-q1's 0.8 does not), jpeg at 3.44x that
     assert "| sparc | 0.0900 (1.00×, `sparc`) |" in text
     assert "| jpeg | 0.3100 (3.44×, `jpeg:quality=5`) |" in text
