@@ -22,8 +22,10 @@ def frame() -> np.ndarray:
     return np.ascontiguousarray(image[:, :, ::-1])  # `sparc frame` writes RGB as PNG
 
 
-def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame):
-    sparc, backbone = load("sparc"), load("hyperprior")
+@pytest.mark.parametrize("name, base", [("sparc", "hyperprior"),
+                                        ("sparc-bq1-q1", "hyperprior-q1")])
+def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame, name, base):
+    sparc, backbone = load(name), load(base)
     assert sparc.manifest["selector_trained"] is True
     state = np.zeros(9, np.float32)
     masked = SparcEncoder(sparc, camera="agentview").encode(frame, state)
@@ -42,7 +44,8 @@ def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame):
 @pytest.mark.parametrize("name, base, ratio", [("sparc-temporal-q3", "sparc-q3", 0.6),
                                                ("temporal", "hyperprior", 0.6),
                                                ("temporal-q1", "hyperprior-q1", 0.75),
-                                               ("temporal-q2", "hyperprior-q2", 0.75)])
+                                               ("temporal-q2", "hyperprior-q2", 0.75),
+                                               ("sparc-temporal-bq1-q1", "sparc-bq1-q1", 0.75)])
 def test_the_temporal_prior_codes_a_repeated_frame_for_fewer_bytes(frame, name, base, ratio):
     """A static scene: the second frame is predicted from the first, decoded exactly
     as its base model decodes it; a refresh costs what the base model's frame costs."""
