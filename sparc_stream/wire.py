@@ -108,8 +108,10 @@ def _unpack_array(code: int, data: bytes) -> np.ndarray:
         raise MalformedMessage(f"malformed array: {e}") from e
     if not isinstance(dtype, str) or dtype not in _DTYPES:
         raise ShapeError(f"array dtype {dtype!r} is not allowed on the wire")
+    # No side may exceed the byte limit: numpy refuses a shape whose sides multiply past
+    # its own size limit (ValueError) even when another side is 0 and the array is empty.
     if not (isinstance(shape, list) and len(shape) <= 8
-            and all(type(s) is int and s >= 0 for s in shape)):
+            and all(type(s) is int and 0 <= s <= MAX_ARRAY_BYTES for s in shape)):
         raise ShapeError(f"array shape {shape!r} is malformed")
     if not isinstance(raw, bytes):
         raise MalformedMessage(f"array data is a {type(raw).__name__}, not bytes")

@@ -424,6 +424,9 @@ def test_object_arrays_cannot_be_built():
     ([2, True, 3], bytes(6)),
     ("223", bytes(12)),
     ([2**62, 2**62, 3], b""),  # a product that overflows int64
+    # empty (a side is 0), but its other sides multiply past numpy's size limit: found by
+    # the 100k fuzz run, numpy's reshape raised a bare ValueError
+    ([0, 256, 0, 2**56], b""),
 ])
 def test_array_shape_must_match_its_bytes(shape, raw):
     body = body_of(samples()["raw"])
