@@ -636,7 +636,7 @@ class Report:
             side = src.get("how", "distortion_size") if src.has("how", "distortion_size") else 0
             rows.append([(src.name(),), (src.fig("how", "lmbda", fmt="g"),),
                          (src.fig("how", "distortion_size"),) if side else ("full",),
-                         (src.fig(*last, "step"),), (src.opt("wall_s_this_run", fmt=".0f"),),
+                         (src.fig(*last, "step"),), (src.opt("wall_s", fmt=".0f"),),
                          (src.fig(*last, "val_bpp", fmt=".4f"),),
                          (src.fig(*last, "val_psnr", fmt=".2f"),),
                          (src.opt(*last, f"val_psnr_{side}", fmt=".2f") if side else None,)])
@@ -644,7 +644,8 @@ class Report:
         self.curves = sources
         return ["Each point's zoo manifest: its trainer's held-out figures (estimated bpp, "
                 "PSNR of the full frame, and PSNR at the side its distortion is measured "
-                "at) at its last step; the plot shows them at every checkpoint. "
+                "at) at its last step; the plot shows them at every checkpoint. `wall s`: "
+                "the run's wall time over all its resumes (– where not recorded). "
                 "`distortion side`: "
                 "frames area-averaged to that side before the MSE (the policy's input).",
                 Table(["manifest", "λ", "distortion side", "steps", "wall s", "bpp", "PSNR",
