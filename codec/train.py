@@ -138,7 +138,8 @@ def evaluate(model: SPARC, frames: np.ndarray, size: int = 0) -> dict:
         x_hat = out["x_hat"].clamp(0, 1)
         rates.append(bpp(out["likelihoods"], x.shape[2] * x.shape[3]))
         psnrs.append(_psnr(x_hat, x))
-        low.append(_psnr(_downscaled(x_hat, size), _downscaled(x, size)))
+        if size:
+            low.append(_psnr(_downscaled(x_hat, size), _downscaled(x, size)))
     model.train()
     result = {"bpp": torch.cat(rates).mean().item(), "psnr": torch.cat(psnrs).mean().item()}
     if size:
