@@ -117,17 +117,15 @@ def _psnr(raw: np.ndarray, decoded: np.ndarray) -> float:
     return float(10 * np.log10(255.0**2 / max(mse, 1e-10)))
 
 
-def _area(image: np.ndarray, size: int) -> np.ndarray:
-    """``image`` (H, W, 3) area-averaged to ``size``² as the policy sees it (H a multiple)."""
-    k = image.shape[0] // size
-    return image.astype(np.float64).reshape(size, k, size, k, 3).mean((1, 3))
-
-
 def _psnr_policy(raw: np.ndarray, decoded: np.ndarray, size: int) -> float:
-    """PSNR of both frames at the policy's input side (what it looks at)."""
-    if raw.shape[0] % size or raw.shape[1] != raw.shape[0]:
-        return _psnr(raw, decoded)
-    return _psnr(_area(raw, size), _area(decoded, size))
+    """PSNR of both frames as the policy sees them: through its own resize to ``size``."""
+    import torch
+
+    from server.policy.modules import resize
+
+    small = resize(torch.from_numpy(np.stack([raw, decoded])).permute(0, 3, 1, 2).double(),
+                   size)
+    return _psnr(small[0].numpy(), small[1].numpy())
 
 
 def _policy_figures(policy, raw: list[np.ndarray], decoded: list[np.ndarray], demo, t: int,
