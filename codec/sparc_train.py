@@ -224,7 +224,7 @@ class SparcTrainer:
         if self.model.selector is not None:
             rate = multi_camera_tilted_rate([bits[:, i] for i in range(k)],
                                             [m[:, i] for i in range(k)], cfg.alpha).mean()
-            loss = action + cfg.lmbda * rate
+            loss = loss + cfg.lmbda * rate
         pixels = data.image_size ** 2
         with torch.no_grad():
             y_bits = (m * bits).flatten(2).sum(2)  # (B, K)

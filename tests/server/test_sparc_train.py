@@ -234,3 +234,11 @@ def test_distillation_targets_are_the_policys_view_of_the_raw_frames(setup):
     assert stats["distill"] > 0
     assert stats["loss"] == pytest.approx(stats["action_loss"] + 0.5 * stats["distill"],
                                           rel=1e-5)
+    # Joint training keeps the feature term beside the action loss and the rate.
+    cfg = SparcTrainConfig(data=[str(paths["train"])], val_data=[str(paths["val"])],
+                           out=str(tmp / "d2"), batch=3, val_rows=6, steps=2, distill=0.5,
+                           lmbda=0.1)
+    stats = SparcTrainer(cfg, "joint", base, policy, train, val, teacher).evaluate()
+    assert stats["distill"] > 0 and stats["tilted_rate"] > 0
+    assert stats["loss"] == pytest.approx(
+        stats["action_loss"] + 0.5 * stats["distill"] + 0.1 * stats["tilted_rate"], rel=1e-5)
