@@ -239,9 +239,11 @@ class SimConfig:
                                        "falls to this fraction of a chunk (0..1); lockstep "
                                        "executes chunk * (1 - threshold) actions per chunk")
     # latest_only, not LeRobot's weighted_average: with the answer ~3.4 control steps late
-    # (CPU server), blending the stale plan into the fresh one cost Lift episodes
-    # (sparc demo, seeds 42-61, 20 Hz: latest_only 17/20 and 13/20 in two runs,
-    # weighted_average 12/20; an offline replay at a fixed 4-step delay: 7/8 vs 4/8).
+    # (CPU server), blending the stale plan into the fresh one cost Lift episodes (sparc
+    # demo, seeds 42-61, 20 Hz, before the queue's placement fix: latest_only 17/20 and
+    # 13/20 in two runs, weighted_average 12/20; an offline replay at a fixed 4-step delay:
+    # 7/8 vs 4/8). After the fix latest_only keeps 18/20 (results/demo_realtime_aligned.json);
+    # weighted_average has not been measured again.
     aggregation: str = _opt("latest_only", "how overlapping chunks merge: "
                             + ", ".join(AGGREGATIONS), choices=AGGREGATIONS)
     run_mode: str = _opt("realtime", "realtime: wall clock at the control rate, an empty queue "

@@ -50,9 +50,12 @@ ROLES = ("server", "edge", "sim")  # start order; they stop in reverse
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_episode_arguments(p, DEFAULT_EPISODES, f"{DEFAULT_EPISODES}: under a minute lockstep, "
                           "about two minutes realtime on 2 CPU cores")
-    # Lockstep by default: on a CPU-only machine the answer comes ~3 control steps late at
-    # 20 Hz and the shipped policy, trained without latency, loses Lift episodes to it
-    # (13-17/20 realtime vs 20/20 lockstep on seeds 42-61, results/demo_*.json).
+    # Lockstep by default: it reproduces `sparc eval`. In real time on a CPU-only machine the
+    # answer comes ~3 control steps late at 20 Hz and the shipped policy, trained without
+    # latency, still loses a Lift episode or two to it (18/20 realtime vs 20/20 lockstep on
+    # seeds 42-61, results/demo_realtime_aligned.json; the 13-17/20 of the other
+    # results/demo_realtime*.json were measured before the queue placed a chunk by the
+    # actions executed since its observation).
     p.add_argument("--run-mode", choices=("realtime", "lockstep"), default="lockstep",
                    help="lockstep: the sim waits for every chunk (reproduces `sparc eval`); "
                         "realtime: 20 Hz wall clock with the async action queue")
