@@ -2,7 +2,11 @@
 
 Stage ``backbone``: rate-distortion training of the mean-scale hyperprior on camera
 frames recorded with `sparc record` (every camera, one codec for all, paper App. A):
-``loss = lambda * 255^2 * MSE + bpp``. The SPARC phases (decoder warm-up on the
+``loss = lambda * 255^2 * MSE + bpp``. With ``--policy-weight`` the distortion also counts
+what the frozen policy sees: the error of its camera tokens on the decoded frame against
+the raw frame's (:func:`perception_error`), so the encoder keeps the small objects the
+policy localizes (a can of 3x3 pixels at the policy's 64² weighs nothing in a frame's
+MSE, and an MSE-trained backbone drops it). The SPARC phases (decoder warm-up on the
 policy's action loss, then joint training with the tilted rate loss) build on the
 same loop and checkpoint format.
 
@@ -18,6 +22,7 @@ import logging
 import math
 import pathlib
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -56,6 +61,13 @@ class BackboneTrainConfig:
     full_res_weight: float = field(default=0.1, metadata={
         "help": "with --distortion-size: weight of the full-resolution MSE added to it, "
                 "which keeps the decoded frame free of detail that averages away"})
+    policy_weight: float = field(default=0.0, metadata={
+        "help": "weight of the policy's perception in the distortion: the frozen policy's "
+                "camera tokens of the decoded frame against the raw frame's, each token's "
+                "squared error over its mean square (perception_error); 0: pixels only"})
+    policy: str = field(default="", metadata={
+        "help": "policy checkpoint whose action loss (SPARC phases) or camera tokens "
+                "(--policy-weight) train the codec (default: shipped)"})
     checkpoint_every: int = field(default=250, metadata={"help": "steps between checkpoints"})
     threads: int = field(default=0, metadata={"help": "torch threads (0: torch's default)"})
     seed: int = field(default=0, metadata={"help": "random seed"})
@@ -73,8 +85,9 @@ class BackboneTrainConfig:
                 raise ConfigError(f"--{name} must be positive, got {getattr(self, name)}")
         if self.lmbda <= 0:
             raise ConfigError(f"--lmbda must be positive, got {self.lmbda}")
-        if self.distortion_size < 0 or self.full_res_weight < 0:
-            raise ConfigError("--distortion-size and --full-res-weight must not be negative")
+        if self.distortion_size < 0 or self.full_res_weight < 0 or self.policy_weight < 0:
+            raise ConfigError("--distortion-size, --full-res-weight and --policy-weight must "
+                              "not be negative")
 
 
 def load_frames(paths: list[str], stride: int) -> np.ndarray:
@@ -112,13 +125,35 @@ def distortion(x_hat: torch.Tensor, x: torch.Tensor, size: int = 0,
     return low + full_res_weight * mse
 
 
+# The frozen policy's view of frames: (B, 3, H, W) in [0, 1] -> tokens (B, T, d).
+Perception = Callable[[torch.Tensor], torch.Tensor]
+
+
+def perception_error(features: Perception, x_hat: torch.Tensor, x: torch.Tensor,
+                     per_frame: bool = False) -> torch.Tensor:
+    """How differently the policy sees ``x_hat`` and ``x``: per token, the squared error
+    over the raw token's mean square, averaged over tokens (a keypoint token weighs as
+    much as a pooled one). Gradients reach ``x_hat`` only."""
+    with torch.no_grad():
+        target = features(x)
+        scale = target.pow(2).mean(-1).clamp_min(1e-8)
+    err = ((features(x_hat) - target).pow(2).mean(-1) / scale).mean(-1)
+    return err if per_frame else err.mean()
+
+
 def rd_loss(out: dict, x: torch.Tensor, lmbda: float, size: int = 0,
-            full_res_weight: float = 0.0) -> tuple[torch.Tensor, dict]:
+            full_res_weight: float = 0.0, features: Perception | None = None,
+            policy_weight: float = 0.0) -> tuple[torch.Tensor, dict]:
     n_pix = x.shape[2] * x.shape[3]
     rate = bpp(out["likelihoods"], n_pix).mean()
     dist = distortion(out["x_hat"], x, size, full_res_weight)
+    stats = {"mse": dist.item()}
+    if features is not None and policy_weight > 0:
+        seen = perception_error(features, out["x_hat"].clamp(0, 1), x)
+        dist = dist + policy_weight * seen
+        stats["perception"] = seen.item()
     loss = lmbda * 255.0**2 * dist + rate
-    return loss, {"bpp": rate.item(), "mse": dist.item(), "loss": loss.item()}
+    return loss, {"bpp": rate.item(), **stats, "loss": loss.item()}
 
 
 def _psnr(x_hat: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -127,11 +162,13 @@ def _psnr(x_hat: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def evaluate(model: SPARC, frames: np.ndarray, size: int = 0) -> dict:
+def evaluate(model: SPARC, frames: np.ndarray, size: int = 0,
+             features: Perception | None = None) -> dict:
     """Estimated bpp and PSNR of the rounded (inference) path on held-out frames; with
-    ``size`` also the PSNR of both area-averaged to that side (``psnr_<size>``)."""
+    ``size`` also the PSNR of both area-averaged to that side (``psnr_<size>``), with
+    ``features`` the policy's perception error (``perception``)."""
     model.eval()
-    rates, psnrs, low = [], [], []
+    rates, psnrs, low, seen = [], [], [], []
     for i in range(0, len(frames), 16):
         x = _to_tensor(frames[i:i + 16])
         out = model.backbone(x)
@@ -140,10 +177,14 @@ def evaluate(model: SPARC, frames: np.ndarray, size: int = 0) -> dict:
         psnrs.append(_psnr(x_hat, x))
         if size:
             low.append(_psnr(_downscaled(x_hat, size), _downscaled(x, size)))
+        if features is not None:
+            seen.append(perception_error(features, x_hat, x, per_frame=True))
     model.train()
     result = {"bpp": torch.cat(rates).mean().item(), "psnr": torch.cat(psnrs).mean().item()}
     if size:
         result[f"psnr_{size}"] = torch.cat(low).mean().item()
+    if features is not None:
+        result["perception"] = torch.cat(seen).mean().item()
     return result
 
 
@@ -233,8 +274,13 @@ def _init_backbone(model: SPARC | None, name: str) -> dict:
     return {"model": name, "model_id": start.model_id, "weights_hash": start.weights_hash}
 
 
-def train_backbone(cfg: BackboneTrainConfig) -> dict:
+def train_backbone(cfg: BackboneTrainConfig, features: Perception | None = None,
+                   policy: dict | None = None) -> dict:
+    """``features``: the frozen policy's view (needed for --policy-weight; without the
+    weight it is only measured), ``policy`` its model id and weights hash for the manifest."""
     cfg.validate()
+    if cfg.policy_weight > 0 and features is None:
+        raise ConfigError("--policy-weight needs the policy's camera features")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -262,7 +308,7 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
         init_from = _init_backbone(model, cfg.init)
     t0, wall0 = time.time(), (history[-1].get("wall_s", 0.0) if history else 0.0)
     if step == 0:  # the curve against steps starts from what training starts from
-        ev = evaluate(model, val, cfg.distortion_size)
+        ev = evaluate(model, val, cfg.distortion_size, features)
         history.append({"step": 0, **{f"val_{k}": v for k, v in ev.items()}, "wall_s": 0.0})
     bar = tqdm(total=cfg.steps, initial=step, desc="train codec backbone", unit="step")
     while step < cfg.steps:
@@ -270,23 +316,24 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
         for g in opt.param_groups:
             g["lr"] = _lr(cfg, step)
         loss, stats = rd_loss(model.backbone(batch), batch, cfg.lmbda, cfg.distortion_size,
-                              cfg.full_res_weight)
+                              cfg.full_res_weight, features, cfg.policy_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         step += 1
         bar.update(1)
-        bar.set_postfix(bpp=f"{stats['bpp']:.3f}", mse=f"{stats['mse']:.5f}")
+        bar.set_postfix(bpp=f"{stats['bpp']:.3f}", mse=f"{stats['mse']:.5f}",
+                        **({"seen": f"{stats['perception']:.4f}"} if "perception" in stats else {}))
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            ev = evaluate(model, val, cfg.distortion_size)
+            ev = evaluate(model, val, cfg.distortion_size, features)
             history.append({"step": step, **stats, **{f"val_{k}": v for k, v in ev.items()},
                             "wall_s": wall0 + time.time() - t0})
             log.info("step %d: held-out %s", step,
                      ", ".join(f"{k} {v:.4f}" for k, v in ev.items()))
             _save_checkpoint(out, model, opt, step, cfg, history)
     bar.close()
-    final = evaluate(model, val, cfg.distortion_size)
+    final = evaluate(model, val, cfg.distortion_size, features)
     result = {"steps": step, "val": final, "history": history,
               "weights_hash": weights_hash(model.state_dict())}
     if cfg.ship:
@@ -297,7 +344,8 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
             # Its own lambda and distortion side tell the rungs of one ladder apart.
             "model_id": (f"{init_from['model_id']}-ft{step}" if init_from is not None
                          else f"hyperprior-N{cfg.N}M{cfg.M}-s{step}") + f"-l{cfg.lmbda:g}"
-            + (f"-d{cfg.distortion_size}" if cfg.distortion_size else ""),
+            + (f"-d{cfg.distortion_size}" if cfg.distortion_size else "")
+            + (f"-p{cfg.policy_weight:g}" if cfg.policy_weight else ""),
             "trained": True, "stage": "backbone",
             "how": {"command": "sparc train codec --stage backbone", **asdict(cfg)},
             "frames": {"train": int(len(train)), "held_out": int(len(val)),
@@ -310,6 +358,8 @@ def train_backbone(cfg: BackboneTrainConfig) -> dict:
         }
         if init_from is not None:
             manifest["init"] = init_from
+        if policy is not None:  # whose eyes the perception term (and its figure) used
+            manifest["policy"] = policy
         save_zoo(model, pathlib.Path(cfg.ship), manifest)
         log.info("shipped %s", cfg.ship)
     return result

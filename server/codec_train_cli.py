@@ -162,11 +162,32 @@ def run_temporal(cfg) -> dict:
     return result
 
 
+def _policy_perception(path: str):
+    """The frozen policy's view of single frames, for the backbone's perception term,
+    and what names it in the manifest."""
+    import torch
+
+    from server import DEFAULT_POLICY
+    from server.policy import load_policy
+
+    policy = load_policy(path or DEFAULT_POLICY).eval()
+    for p in policy.parameters():
+        p.requires_grad_(False)
+
+    def features(frames: torch.Tensor) -> torch.Tensor:
+        return policy.camera_features(frames[:, None])[:, 0]
+
+    return features, {"model_id": policy.model_id, "weights_hash": policy.weights_hash}
+
+
 def temporal_name(name: str) -> str:
     """The zoo name of ``name`` composed with the temporal prior: the backbone ladder's
-    ``hyperprior[-qK]`` -> ``temporal[-qK]``, ``sparc-qK`` -> ``sparc-temporal-qK``."""
+    ``hyperprior[-qK]`` -> ``temporal[-qK]``, ``sparc-qK`` -> ``sparc-temporal-qK``, the
+    perceptual ladder's ``perceptual-qK`` -> ``perceptual-temporal-qK``."""
     if name == "hyperprior" or name.startswith("hyperprior-q"):
         return name.replace("hyperprior", "temporal", 1)
+    if name.startswith("perceptual-q"):
+        return name.replace("perceptual-", "perceptual-temporal-", 1)
     return name.replace("sparc-", "sparc-temporal-", 1) if name.startswith("sparc-") \
         else f"{name}-temporal"
 
@@ -192,6 +213,8 @@ def run(args) -> int:
         backbone = args.backbone or "hyperprior"
         print(ship_sparc_from_backbone(backbone, cfg.ship, cfg.seed or 0))
         return 0
-    result = train_backbone(cfg)
+    features, policy = _policy_perception(cfg.policy) if cfg.policy_weight > 0 or cfg.policy \
+        else (None, None)
+    result = train_backbone(cfg, features, policy)
     print(json.dumps({"steps": result["steps"], "held_out": result["val"]}, indent=2))
     return 0

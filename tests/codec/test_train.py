@@ -103,3 +103,56 @@ def test_distortion_at_the_policy_side_ignores_what_area_averaging_removes():
     assert abs(distortion(x_hat, x, size=4, full_res_weight=0.1).item() - 0.001) < 1e-6
     shifted = x + 0.1  # a change the policy does see costs the same at both sides
     assert abs(distortion(shifted, x, size=4).item() - distortion(shifted, x).item()) < 1e-6
+
+
+def _bright_spot_features(frames):
+    """A stand-in for the policy's eyes (the edge of the system, not what is tested):
+    one token, where a 4x4 bright spot is and how bright it is."""
+    import torch
+
+    weight = frames.mean(1).flatten(1).softmax(-1) * 64
+    ys, xs = torch.meshgrid(torch.arange(64.0), torch.arange(64.0), indexing="ij")
+    pos = torch.stack([(weight * ys.flatten()).sum(-1), (weight * xs.flatten()).sum(-1)], -1)
+    return torch.cat([pos, frames.amax((1, 2, 3))[:, None]], -1)[:, None]
+
+
+def test_perception_error_sees_a_small_object_that_the_mse_barely_sees():
+    import torch
+
+    from codec.train import distortion, perception_error
+
+    x = torch.full((2, 3, 64, 64), 0.3)
+    x[:, :, 10:14, 40:44] = 1.0  # the "can": 16 of 4096 pixels
+    gone = x.clone()
+    gone[:, :, 10:14, 40:44] = 0.3
+    noisy = (x + 0.08 * torch.randn_like(x)).clamp(0, 1)
+    # The frame's MSE prefers losing the object to a little noise everywhere ...
+    assert distortion(gone, x) < distortion(noisy, x)
+    # ... the policy's view does not, and is blind to a perfect copy.
+    assert perception_error(_bright_spot_features, gone, x) > \
+        10 * perception_error(_bright_spot_features, noisy, x)
+    assert perception_error(_bright_spot_features, x.clone(), x) == 0
+    x_hat = gone.clone().requires_grad_(True)
+    perception_error(_bright_spot_features, x_hat, x).backward()
+    assert x_hat.grad.abs().sum() > 0
+
+
+def test_policy_weight_needs_features_and_is_recorded(tmp_path):
+    import pytest
+
+    from sparc_stream.config import ConfigError
+
+    data = tmp_path / "demos.hdf5"
+    _demo_file(data)
+    cfg = BackboneTrainConfig(data=[str(data)], out=str(tmp_path / "run"), N=8, M=12, steps=2,
+                              batch=4, frame_stride=1, val_frames=4, checkpoint_every=1,
+                              lr=1e-3, policy_weight=0.5,
+                              ship=str(tmp_path / "zoo" / "p.safetensors"))
+    with pytest.raises(ConfigError, match="--policy-weight"):
+        train_backbone(cfg)
+    result = train_backbone(cfg, _bright_spot_features, {"model_id": "eyes", "weights_hash": "e"})
+    assert all("perception" in h for h in result["history"][1:])
+    shipped = load(cfg.ship)
+    assert shipped.manifest["policy"] == {"model_id": "eyes", "weights_hash": "e"}
+    assert shipped.model_id.endswith("-l0.004-p0.5")
+    assert all("val_perception" in c for c in shipped.manifest["held_out_curve"])

@@ -104,8 +104,11 @@ def test_temporal_models_are_named_after_their_ladder():
     from codec.streams import family
     from server.codec_train_cli import temporal_name
 
-    names = {n: temporal_name(n) for n in ("hyperprior", "hyperprior-q2", "sparc-q3", "mine")}
+    names = {n: temporal_name(n) for n in ("hyperprior", "hyperprior-q2", "sparc-q3",
+                                            "perceptual-q2", "mine")}
     assert names == {"hyperprior": "temporal", "hyperprior-q2": "temporal-q2",
-                     "sparc-q3": "sparc-temporal-q3", "mine": "mine-temporal"}
+                     "sparc-q3": "sparc-temporal-q3", "perceptual-q2": "perceptual-temporal-q2",
+                     "mine": "mine-temporal"}
+    assert family("sparc", {"weights": names["perceptual-q2"]}) == "perceptual-temporal"
     # a composed backbone point belongs to the temporal ladder, as the bare prior does
     assert family("sparc", {"weights": names["hyperprior-q2"]}) == "temporal"
