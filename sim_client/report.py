@@ -639,7 +639,9 @@ class Report:
                          (src.fig(*last, "step"),), (src.opt("wall_s", fmt=".0f"),),
                          (src.fig(*last, "val_bpp", fmt=".4f"),),
                          (src.fig(*last, "val_psnr", fmt=".2f"),),
-                         (src.opt(*last, f"val_psnr_{side}", fmt=".2f") if side else None,)])
+                         (src.opt(*last, f"val_psnr_{side}", fmt=".2f") if side else None,),
+                         (src.opt("how", "policy_weight", fmt="g"),),
+                         (src.opt(*last, "val_perception", fmt=".4f"),)])
             sources.append(src)
         self.curves = sources
         return ["Each point's zoo manifest: its trainer's held-out figures (estimated bpp, "
@@ -647,26 +649,37 @@ class Report:
                 "at) at its last step; the plot shows them at every checkpoint. `wall s`: "
                 "the run's wall time over all its resumes (– where not recorded). "
                 "`distortion side`: "
-                "frames area-averaged to that side before the MSE (the policy's input).",
+                "frames area-averaged to that side before the MSE (the policy's input). "
+                "`policy weight`: the weight of the policy's perception error in the "
+                "distortion (`--policy-weight`), `perception` that error on the held-out "
+                "frames (its camera tokens of the decoded frame against the raw frame's, "
+                "relative; – where the run did not measure it; a fine-tune's curve starts "
+                "with its starting rung's figure).",
                 Table(["manifest", "λ", "distortion side", "steps", "wall s", "bpp", "PSNR",
-                       "PSNR at side"], rows),
+                       "PSNR at side", "policy weight", "perception"], rows),
                 "![backbone ladder: held-out curve against steps]({plot:backbone_curve})",
                 self.commands(sources)]
 
     def write_backbone_plot(self, directory: pathlib.Path, plt) -> None:
-        fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
-        for src in self.curves:
+        fig, (left, right, seen) = plt.subplots(1, 3, figsize=(14, 4))
+        for i, src in enumerate(self.curves):  # one colour per run in every panel
             curve = src.get("held_out_curve")
             side = src.get("how").get("distortion_size") or 0
             steps = [c["step"] for c in curve]
             label = pathlib.PurePosixPath(src.rel).stem
-            left.plot(steps, [c["val_bpp"] for c in curve], "o-", label=label)
+            left.plot(steps, [c["val_bpp"] for c in curve], "o-", color=f"C{i}", label=label)
             key = f"val_psnr_{side}" if side else "val_psnr"
-            right.plot(steps, [c.get(key, c["val_psnr"]) for c in curve], "o-",
+            right.plot(steps, [c.get(key, c["val_psnr"]) for c in curve], "o-", color=f"C{i}",
                        label=f"{label} ({f'at {side}²' if side else 'full size'})")
+            measured = [c for c in curve if "val_perception" in c]
+            if measured:
+                seen.plot([c["step"] for c in measured], [c["val_perception"] for c in measured],
+                          "o-", color=f"C{i}", label=label)
         left.set(xlabel="training step", ylabel="held-out bpp (estimated)", yscale="log")
         right.set(xlabel="training step", ylabel="held-out PSNR, dB")
-        for ax in (left, right):
+        seen.set(xlabel="training step", ylabel="held-out perception error (policy's tokens)",
+                 yscale="log")
+        for ax in (left, right, seen):
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
         fig.tight_layout()
