@@ -22,18 +22,23 @@ def frame() -> np.ndarray:
     return np.ascontiguousarray(image[:, :, ::-1])  # `sparc frame` writes RGB as PNG
 
 
-@pytest.mark.parametrize("name, base", [("sparc", "hyperprior"),
-                                        ("sparc-bq1-q1", "hyperprior-q1")])
-def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame, name, base):
+# Each SPARC point against the backbone it was trained on; the shares are what its
+# selector keeps of this frame with room (sparc-pq1-q1, lambda 0.03, masks about 19 %).
+@pytest.mark.parametrize("name, base, share", [("sparc-q3", "hyperprior", 0.8),
+                                               ("sparc-bq1-q1", "hyperprior-q1", 0.8),
+                                               ("sparc-pq1-q1", "perceptual-q1", 0.9),
+                                               ("sparc-pq2-q1", "perceptual-q2", 0.5)])
+def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame, name, base, share):
     sparc, backbone = load(name), load(base)
+    assert sparc.manifest["backbone"]["weights_hash"] == backbone.weights_hash
     assert sparc.manifest["selector_trained"] is True
     state = np.zeros(9, np.float32)
     masked = SparcEncoder(sparc, camera="agentview").encode(frame, state)
     plain = HyperpriorEncoder(backbone, camera="agentview").encode(frame)
     assert masked.payload != plain.payload
-    assert masked.latent_bytes < 0.8 * plain.latent_bytes, (masked.latent_bytes,
-                                                             plain.latent_bytes)
-    assert masked.timings["coded_symbols"] < 0.8 * masked.timings["total_symbols"]
+    assert masked.latent_bytes < share * plain.latent_bytes, (masked.latent_bytes,
+                                                               plain.latent_bytes)
+    assert masked.timings["coded_symbols"] < share * masked.timings["total_symbols"]
     decoded = SparcDecoder(sparc, camera="agentview").decode(masked, state)
     own, _ = sparc.model.reconstruct(frame, None, state, 0)
     np.testing.assert_array_equal(decoded, own)
@@ -45,7 +50,11 @@ def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame, name, base
                                                ("temporal", "hyperprior", 0.6),
                                                ("temporal-q1", "hyperprior-q1", 0.75),
                                                ("temporal-q2", "hyperprior-q2", 0.75),
-                                               ("sparc-temporal-bq1-q1", "sparc-bq1-q1", 0.75)])
+                                               ("sparc-temporal-bq1-q1", "sparc-bq1-q1", 0.75),
+                                               ("perceptual-temporal-q1", "perceptual-q1", 0.8),
+                                               ("perceptual-temporal-q2", "perceptual-q2", 0.8),
+                                               ("sparc-temporal-pq1-q1", "sparc-pq1-q1", 0.75),
+                                               ("sparc-temporal-pq2-q1", "sparc-pq2-q1", 0.75)])
 def test_the_temporal_prior_codes_a_repeated_frame_for_fewer_bytes(frame, name, base, ratio):
     """A static scene: the second frame is predicted from the first, decoded exactly
     as its base model decodes it; a refresh costs what the base model's frame costs."""
@@ -77,3 +86,9 @@ def test_the_backbone_ladder_is_ordered_by_rate(frame):
         sizes.append(coded.latent_bytes)
     assert sizes[0] < sizes[1] < sizes[2], sizes
     assert min(psnr64) > 22.0, psnr64
+
+
+def test_the_perceptual_ladder_is_ordered_by_rate(frame):
+    sizes = [HyperpriorEncoder(load(n), camera="agentview").encode(frame).latent_bytes
+             for n in ("perceptual-q1", "perceptual-q2")]
+    assert sizes[0] < sizes[1], sizes
