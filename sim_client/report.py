@@ -44,7 +44,7 @@ from sparc_stream.config import ConfigError
 log = logging.getLogger(__name__)
 
 REACH = 0.95  # "bpp to reach": the share of raw-image success a codec point must keep
-SPARC_FAMILY = "sparc"  # the family the others' bpp is divided by
+SPARC_FAMILIES = "sparc"  # the others' bpp is divided by the best of the families named so
 
 # How a computed figure is computed from its inputs' values.
 OPS: dict[str, Callable[..., Any]] = {
@@ -393,7 +393,9 @@ class Report:
         blocks: list[str | Table] = [
             f"The lowest mean bpp of a point of the family whose success rate is at least "
             f"{REACH:.0%} of the raw-image success rate of the same policy and task, with the "
-            f"point's codec setting, and that bpp over the `{SPARC_FAMILY}` family's."]
+            f"point's codec setting, and that bpp over SPARC's: the lowest such bpp of "
+            f"any SPARC family (a family named `{SPARC_FAMILIES}…`: every SPARC ladder, with "
+            f"or without a temporal prior, on any backbone)."]
         for sweep in dict.fromkeys(p.sweep for p in self.points):
             pts = [p for p in self.points if p.sweep == sweep]
             tasks = list(dict.fromkeys(p.task for p in pts))
@@ -403,10 +405,13 @@ class Report:
             rows: list[list[Cell]] = [["raw success", *(
                 (raws[t].k, "/", raws[t].n) if t in raws else ("not measured",)
                 for t in tasks)]]
+            sparc = {t: min((best[(f, t)] for f in families if f.startswith(SPARC_FAMILIES)
+                             and best[(f, t)] is not None), key=lambda p: p.bpp.value,
+                            default=None) for t in tasks}
             for name, fam in families.items():
                 row: list[Cell] = [(fam,)]
                 for t in tasks:
-                    p, ref = best[(name, t)], best.get((SPARC_FAMILY, t))
+                    p, ref = best[(name, t)], sparc[t]
                     if t not in raws:
                         row.append(("no raw-image success",))
                     elif p is None:
@@ -414,7 +419,7 @@ class Report:
                     else:
                         row.append((p.bpp, " (", computed("ratio", p.bpp, ref.bpp, fmt=".2f"),
                                     "×, `", p.codec, "`)") if ref else
-                                   (p.bpp, " (`", p.codec, f"`; {SPARC_FAMILY} not reached)"))
+                                   (p.bpp, " (`", p.codec, "`; SPARC not reached)"))
                 rows.append(row)
             blocks += [f"### `{self.shown}/{sweep}`", Table(["family", *tasks], rows)]
         return blocks

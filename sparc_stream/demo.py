@@ -65,9 +65,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(emulates a slow uplink)")
     p.add_argument("--extra-jitter-ms", type=float, default=0.0,
                    help="realtime: plus a uniform random delay up to this")
-    p.add_argument("--codec", default="hyperprior",
-                   help="codec of every camera stream (any codec.registry name: hyperprior, "
-                        "sparc, jpeg, webp, h264, raw, ...)")
+    # SPARC by default: the zoo's `sparc` is the lowest-bpp SPARC point whose lockstep
+    # success stays within 5 points of raw frames on every task (codec/zoo/sparc.json).
+    p.add_argument("--codec", default="sparc",
+                   help="codec of every camera stream (any codec.registry name: sparc, "
+                        "hyperprior, jpeg, webp, h264, raw, ...)")
     p.add_argument("--codec-option", action="append", default=[], metavar="KEY=VALUE",
                    help="codec option, repeatable (quality=50, crf=38, mask_ratio=0.5); each "
                         "side gets the options its constructor takes")

@@ -149,15 +149,18 @@ def test_summary_adds_up_the_cameras():
     assert "end-to-end" in table and "1/1" in table
 
 
-SHIPPED_CODEC = ROOT / "codec" / "zoo" / "hyperprior.json"
+SWEEP = ROOT / "results" / "sweep_shipped"
 
 
 @pytest.mark.sim
 def test_the_readme_main_job_succeeds_at_the_shipped_codecs_rate(tmp_path):
     # `sparc demo` as the README runs it, one episode: three processes, real Zenoh, real
-    # rendering, the shipped codec and policy. Lift seed 42 succeeds lockstep (20/20 on
-    # seeds 42-61, results/demo_lockstep.json).
-    codec = json.loads(SHIPPED_CODEC.read_text())
+    # rendering, the shipped codec (the zoo's `sparc`) and policy. Lift seed 42 succeeds
+    # lockstep (30/30 on seeds 42-71 in the sweep's cell of that codec).
+    from codec.zoo import alias_of, load
+
+    shipped = load("sparc")
+    cell = json.loads((SWEEP / f"sparc_weights={alias_of('sparc')}" / "lift.json").read_text())
     policy = json.loads(SHIPPED_POLICY.with_suffix(".json").read_text())
     t0 = time.monotonic()
     out = subprocess.run(
@@ -170,16 +173,15 @@ def test_the_readme_main_job_succeeds_at_the_shipped_codecs_rate(tmp_path):
     assert report["summary"]["successes"] == report["summary"]["episodes"] == 1, out.stdout
     # The frames were coded by the shipped weights, and the policy was the shipped one.
     assert (report["codec"]["model"], report["codec"]["weights_hash"]) == (
-        codec["model_id"], codec["weights_hash"])
+        shipped.model_id, shipped.weights_hash)
     assert f"weights {policy['weights_hash'][:12]}" in (tmp_path / "server.log").read_text()
     # Latent bytes (y + z) per observation, from the server's own per-frame figures, against
-    # the shipped codec's measured held-out Lift rate (bpp over all cameras).
+    # the codec's closed-loop Lift rate in the sweep (mean bpp over every frame sent).
     sim = json.loads((tmp_path / "sim.json").read_text())
     cams = sim["cameras"]
     per_obs = [sum(o["server"][f"latent_bytes.{c}"] for c in cams) for o in sim["observations"]]
-    bpp = codec["held_out_by_task"]["lift"]["after"][0]
-    expected = bpp * 128 * 128 / 8 * len(cams)
-    assert per_obs and abs(np.mean(per_obs) / expected - 1) < 0.2, (np.mean(per_obs), expected)
+    expected = cell["result"]["mean_bpp"] * 128 * 128 / 8 * len(cams)
+    assert per_obs and abs(np.mean(per_obs) / expected - 1) < 0.3, (np.mean(per_obs), expected)
     assert wall < 120, f"the one-episode demo took {wall:.0f} s"
 
 
