@@ -24,10 +24,13 @@ def frame() -> np.ndarray:
 
 # Each SPARC point against the backbone it was trained on; the shares are what its
 # selector keeps of this frame with room (sparc-pq1-q1, lambda 0.03, masks about 19 %).
+# sparc-pq1-q2 (lambda 0.01) is left out: it masks under 1 % and writes this frame in
+# its backbone's byte count.
 @pytest.mark.parametrize("name, base, share", [("sparc-q3", "hyperprior", 0.8),
                                                ("sparc-bq1-q1", "hyperprior-q1", 0.8),
                                                ("sparc-pq1-q1", "perceptual-q1", 0.9),
-                                               ("sparc-pq2-q1", "perceptual-q2", 0.5)])
+                                               ("sparc-pq2-q1", "perceptual-q2", 0.5),
+                                               ("sparc-pq2-q2", "perceptual-q2", 0.6)])
 def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame, name, base, share):
     sparc, backbone = load(name), load(base)
     assert sparc.manifest["backbone"]["weights_hash"] == backbone.weights_hash
@@ -54,7 +57,9 @@ def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame, name, base
                                                ("perceptual-temporal-q1", "perceptual-q1", 0.8),
                                                ("perceptual-temporal-q2", "perceptual-q2", 0.8),
                                                ("sparc-temporal-pq1-q1", "sparc-pq1-q1", 0.75),
-                                               ("sparc-temporal-pq2-q1", "sparc-pq2-q1", 0.75)])
+                                               ("sparc-temporal-pq2-q1", "sparc-pq2-q1", 0.75),
+                                               ("sparc-temporal-pq1-q2", "sparc-pq1-q2", 0.8),
+                                               ("sparc-temporal-pq2-q2", "sparc-pq2-q2", 0.75)])
 def test_the_temporal_prior_codes_a_repeated_frame_for_fewer_bytes(frame, name, base, ratio):
     """A static scene: the second frame is predicted from the first, decoded exactly
     as its base model decodes it; a refresh costs what the base model's frame costs."""
