@@ -107,7 +107,7 @@ def test_the_default_sparc_is_an_alias_of_a_trained_ladder_point():
     target = alias_of("sparc")
     assert target is not None and target.startswith(("sparc-q", "sparc-temporal-q",
                                                      "sparc-temporal-pq"))
-    assert load(target).manifest.get("selector_trained", True)
+    assert load(target).manifest["selector_trained"] is True
     assert load("sparc").weights_hash == load(target).weights_hash
     assert alias_of("hyperprior") is None
 

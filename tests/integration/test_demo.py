@@ -181,7 +181,7 @@ def test_the_readme_main_job_succeeds_at_the_shipped_codecs_rate(tmp_path):
     cams = sim["cameras"]
     per_obs = [sum(o["server"][f"latent_bytes.{c}"] for c in cams) for o in sim["observations"]]
     expected = cell["result"]["mean_bpp"] * 128 * 128 / 8 * len(cams)
-    assert per_obs and abs(np.mean(per_obs) / expected - 1) < 0.3, (np.mean(per_obs), expected)
+    assert per_obs and abs(np.mean(per_obs) / expected - 1) < 0.2, (np.mean(per_obs), expected)
     assert wall < 120, f"the one-episode demo took {wall:.0f} s"
 
 
