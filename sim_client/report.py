@@ -44,7 +44,7 @@ from sparc_stream.config import ConfigError
 log = logging.getLogger(__name__)
 
 REACH = 0.95  # "bpp to reach": the share of raw-image success a codec point must keep
-SPARC_FAMILIES = "sparc"  # the others' bpp is divided by the best of the families named so
+SPARC_PREFIX = "sparc"  # the others' bpp is divided by the best family named so
 
 # How a computed figure is computed from its inputs' values.
 OPS: dict[str, Callable[..., Any]] = {
@@ -394,7 +394,7 @@ class Report:
             f"The lowest mean bpp of a point of the family whose success rate is at least "
             f"{REACH:.0%} of the raw-image success rate of the same policy and task, with the "
             f"point's codec setting, and that bpp over SPARC's: the lowest such bpp of "
-            f"any SPARC family (a family named `{SPARC_FAMILIES}…`: every SPARC ladder, with "
+            f"any SPARC family (a family named `{SPARC_PREFIX}…`: every SPARC ladder, with "
             f"or without a temporal prior, on any backbone)."]
         for sweep in dict.fromkeys(p.sweep for p in self.points):
             pts = [p for p in self.points if p.sweep == sweep]
@@ -405,7 +405,7 @@ class Report:
             rows: list[list[Cell]] = [["raw success", *(
                 (raws[t].k, "/", raws[t].n) if t in raws else ("not measured",)
                 for t in tasks)]]
-            sparc = {t: min((best[(f, t)] for f in families if f.startswith(SPARC_FAMILIES)
+            sparc = {t: min((best[(f, t)] for f in families if f.startswith(SPARC_PREFIX)
                              and best[(f, t)] is not None), key=lambda p: p.bpp.value,
                             default=None) for t in tasks}
             for name, fam in families.items():

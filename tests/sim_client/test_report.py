@@ -141,7 +141,10 @@ def test_new_rd_format_per_task_and_computed_intervals_trace(tmp_path):
         {"codec": "sparc:weights=sparc-q1", "family": "sparc", "task": "lift",
          "successes": 8, "episodes": 10, "success_rate": 0.8, "mean_bpp": 0.05},
         {"codec": "sparc", "family": "sparc", "task": "lift", "successes": 10,
-         "episodes": 10, "success_rate": 1.0, "mean_bpp": 0.09}]})
+         "episodes": 10, "success_rate": 1.0, "mean_bpp": 0.09},
+        {"codec": "sparc:weights=sparc-temporal-q2", "family": "sparc-temporal",
+         "task": "lift", "successes": 9, "episodes": 10, "success_rate": 0.9,
+         "mean_bpp": 0.045}]})
     per_task = {"lift": {"observations": 3, "bpp": 0.4, "psnr": 30.1,
                          "action_distortion": 0.002, "chunk_mse": 0.001}}
     _write(root / "rd" / "rd.json", {"argv": ["sparc", "eval-codec"], "models": [
@@ -158,9 +161,11 @@ def test_new_rd_format_per_task_and_computed_intervals_trace(tmp_path):
     ops = {f.op for t in report.tables for i in range(len(t.rows)) for f in t.figures(i)}
     assert {"wilson_lo", "wilson_hi", "ratio", "mean"} <= ops
     assert "| lift | jpeg:quality=5 | 0.4000 | 30.10 | – | +0.0020 | 0.00100 | 3 |" in text
-    # 0.95 x 0.9: sparc reaches it at 0.09 (sparc-q1's 0.8 does not), jpeg at 3.44x that
-    assert "| sparc | 0.0900 (1.00×, `sparc`) |" in text
-    assert "| jpeg | 0.3100 (3.44×, `jpeg:quality=5`) |" in text
+    # 0.95 x 0.9: sparc reaches it at 0.09 (sparc-q1's 0.8 does not), sparc-temporal at
+    # 0.045, the best SPARC family and so the reference; jpeg needs 6.89x that
+    assert "| sparc-temporal | 0.0450 (1.00×, `sparc:weights=sparc-temporal-q2`) |" in text
+    assert "| sparc | 0.0900 (2.00×, `sparc`) |" in text
+    assert "| jpeg | 0.3100 (6.89×, `jpeg:quality=5`) |" in text
     assert "not measured" in text  # no bench, demos, rtc, experts here: said, not raised
 
 
