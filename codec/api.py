@@ -102,7 +102,10 @@ class StreamDecoder(abc.ABC):
 
     def check_frame(self, frame: Frame) -> None:
         """Refuse frames of another codec/model and frames whose state we do not hold."""
-        if (frame.codec, frame.model, frame.weights_hash) != (
+        # A frame that depends on an earlier one may leave the model id out (the refresh
+        # frame that started its stream named it); its weights hash is always checked.
+        model = frame.model if frame.model or frame.refresh else self.model_id
+        if (frame.codec, model, frame.weights_hash) != (
             self.codec_id, self.model_id, self.weights_hash
         ):
             raise ModelMismatch(

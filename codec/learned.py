@@ -168,8 +168,12 @@ class SparcEncoder(_Learned, StreamEncoder):
                  hyper_entropy_enc_ms=(t3 - t2) * 1e3, entropy_enc_ms=(t5 - t4) * 1e3,
                  coded_symbols=float(keep.sum()), total_symbols=float(keep.size),
                  encode_ms=(t5 - t0) * 1e3)
+        # The model id (long: it spells the training lineage) rides on refresh frames, which
+        # every stream and every decoder start from; the weights hash, on every frame, is
+        # what refuses a mismatched decoder in between.
         return Frame(
-            codec=self.codec_id, model=self.model_id, weights_hash=self.weights_hash,
+            codec=self.codec_id, model=self.model_id if refresh else "",
+            weights_hash=self.weights_hash,
             height=image.shape[0], width=image.shape[1], seq=seq, refresh=refresh,
             depends_on=() if refresh else (seq - 1,), state_checksum=cs.checksum,
             payload=header + z_bytes + y_bytes, latent_bytes=len(z_bytes) + len(y_bytes),

@@ -11,12 +11,14 @@ The contract between robot, edge and server (the sim client codes against it too
 * The edge encodes each camera frame of obs ``seq`` with that obs's state, one
   stream encoder per camera, and publishes a ``Frame`` on
   ``sparc/<robot>/frame/<camera>`` with ``obs_seq = seq``, ``capture_ns`` of the
-  raw frame, and in ``timings`` (ms): the codec's own stages, ``encode_ms`` (the
-  whole encode call), ``capture_to_edge_ms`` (capture -> edge receive),
-  ``edge_wait_ms`` (receive -> encode start: pairing and queueing) and
+  raw frame, and in ``timings`` (ms) the three the server reads: ``encode_ms`` (the
+  whole encode call), ``capture_to_edge_ms`` (capture -> edge receive) and
   ``capture_to_send_ms`` (capture -> publish; the server subtracts it from its own
-  receive time to get the network time). ``Frame.seq`` stays the codec stream's
-  own number, used by ``depends_on``.
+  receive time to get the network time). The codec's own stages stay off the wire
+  (on a thin uplink they cost more bytes than SPARC's bitstream; `sparc bench codec`
+  measures them); ``edge_wait_ms`` (receive -> encode start: pairing and queueing)
+  goes into the edge's own telemetry. ``Frame.seq`` stays the codec stream's own
+  number, used by ``depends_on``.
 * The server answers each observation on ``sparc/<robot>/actions`` with
   ``Actions`` (``obs_seq = seq``) or, when it gave up on that observation (a frame
   lost, undecodable or refused, a refresh pending, ...), with one ``ObsDropped``
@@ -279,8 +281,7 @@ class EdgeDaemon:
                 self._refresh.add(cam)  # the encoder may hold half an update: start afresh
             return
         t1 = time.perf_counter()
-        timings = {**frame.timings, "encode_ms": (t1 - t0) * 1e3,
-                   "edge_wait_ms": (t0 - job.received) * 1e3}
+        timings = {"encode_ms": (t1 - t0) * 1e3}
         if job.capture_ns:
             timings["capture_to_edge_ms"] = (job.received_ns - job.capture_ns) / 1e6
             timings["capture_to_send_ms"] = (time.time_ns() - job.capture_ns) / 1e6
@@ -289,7 +290,7 @@ class EdgeDaemon:
                                     timings=timings)
         nbytes = self._frame_pubs[cam].put(frame)
         m.observe("encode_ms", timings["encode_ms"])
-        m.observe("edge_wait_ms", timings["edge_wait_ms"])
+        m.observe("edge_wait_ms", (t0 - job.received) * 1e3)
         m.observe(f"frame_bytes.{cam}", nbytes)
         m.count(f"encoded.{cam}")
         if unheard:

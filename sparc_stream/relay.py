@@ -14,6 +14,11 @@ republishes, key expressions and bytes unchanged, with each topic's own QoS:
   declared by the relay on the other while it lives, so the edge still refreshes
   every stream when a server appears and the sim still waits for both daemons.
 
+As Zenoh's own routing does, a message crosses only towards a side where somebody
+subscribes to its key: one that nobody on the far side wants is counted
+(``up.unsubscribed.telemetry``) and never reaches the link, so the robot's
+telemetry costs a constrained uplink nothing unless the server side listens for it.
+
 Messages are not decoded: each direction has a :class:`sparc_stream.faults.Shaper`
 that drops, duplicates, reorders, delays and corrupts them at the seeded rates of
 ``--drop``, ``--duplicate``, ... (``--fault-directions`` picks the directions,
@@ -146,6 +151,8 @@ class Relay:
     # ------------------------------------------------------------------ data
 
     def _receiver(self, shaper: Shaper, direction: str):
+        dst = DIRECTIONS[direction][1]
+
         def callback(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             kind = kind_of(key)
@@ -155,20 +162,27 @@ class Relay:
             if self._cut.is_set():
                 self.metrics.count(f"{direction}.partitioned.{kind}")
                 return
+            if not self._publisher(dst, key, kind).matching_status.matching:
+                self.metrics.count(f"{direction}.unsubscribed.{kind}")
+                return
             shaper.offer(key, kind, sample.payload.to_bytes())
         return callback
 
+    def _publisher(self, side: str, key: str, kind: str) -> zenoh.Publisher:
+        """This relay's publisher of ``key`` on ``side`` (declared on first use)."""
+        with self._lock:
+            pub = self._pubs.get((side, key))
+            if pub is None:
+                topic = TOPICS[kind]
+                pub = self._pubs[(side, key)] = self._sessions[side].declare_publisher(
+                    key, congestion_control=topic.congestion_control,
+                    priority=topic.priority, express=topic.express,
+                    allowed_destination=_REMOTE)
+            return pub
+
     def _emitter(self, side: str):
         def emit(key: str, kind: str, payload: bytes) -> None:
-            with self._lock:
-                pub = self._pubs.get((side, key))
-                if pub is None:
-                    topic = TOPICS[kind]
-                    pub = self._pubs[(side, key)] = self._sessions[side].declare_publisher(
-                        key, congestion_control=topic.congestion_control,
-                        priority=topic.priority, express=topic.express,
-                        allowed_destination=_REMOTE)
-            pub.put(payload)
+            self._publisher(side, key, kind).put(payload)
         return emit
 
     # ------------------------------------------------------------------ liveliness

@@ -357,7 +357,7 @@ class Frame(Message):
 
     TYPE: ClassVar[str] = "frame"
     codec: str  # stable codec id: "sparc", "hyperprior", "jpeg", "h264", ...
-    model: str  # stable model id ("" for classical codecs)
+    model: str  # stable model id ("" for classical codecs; learned ones: refresh frames only)
     weights_hash: str  # hex digest of the weights ("" for classical codecs)
     height: int
     width: int

@@ -130,6 +130,21 @@ def test_model_mismatch_is_refused(sparc_model, hyperprior_model, image):
         SparcDecoder(sparc_model).decode(dataclasses.replace(frame, weights_hash="0" * 16))
 
 
+def test_model_id_rides_on_refresh_frames_and_the_hash_on_every_frame(sparc_model, image):
+    enc, dec = SparcEncoder(sparc_model), SparcDecoder(sparc_model)
+    first, second = enc.encode(image), enc.encode(image)
+    assert first.model == sparc_model.model_id and second.model == ""
+    assert len(second.to_bytes()) < len(first.to_bytes()) - len(first.model) // 2
+    dec.decode(first)
+    dec.decode(second)  # the stream's refresh frame named the model
+    with pytest.raises(ModelMismatch):  # a refresh frame must name it
+        SparcDecoder(sparc_model).decode(dataclasses.replace(first, model=""))
+    again = SparcDecoder(sparc_model)
+    again.decode(first)
+    with pytest.raises(ModelMismatch):  # the hash still refuses other weights mid-stream
+        again.decode(dataclasses.replace(second, weights_hash="0" * 16))
+
+
 def test_unknown_codec_is_a_typed_error():
     with pytest.raises(UnknownCodec, match="available"):
         make_encoder("no-such-codec")

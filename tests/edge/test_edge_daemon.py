@@ -79,8 +79,9 @@ def video(tmp_path):
 
 
 def opencv_config(path, ep: str, **kw) -> EdgeConfig:
+    kw.setdefault("codec", "raw")
     return EdgeConfig(robot=ROBOT, cameras=(CAM,), source="opencv", opencv_sources=(str(path),),
-                      image_height=SIZE, image_width=SIZE, codec="raw", telemetry_period_s=0.2,
+                      image_height=SIZE, image_width=SIZE, telemetry_period_s=0.2,
                       zenoh=local(listen=(ep,)), **kw)
 
 
@@ -115,10 +116,11 @@ def test_opencv_without_a_robot_publishes_its_own_obs_with_a_zero_state(video):
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
 
 
-def test_opencv_with_a_robot_takes_a_frame_per_robot_obs(video):
+@pytest.mark.parametrize("codec", ["raw", "h264"])
+def test_opencv_with_a_robot_takes_a_frame_per_robot_obs(video, codec):
     path, frames = video
     ep = session.loopback()
-    edge = Edge(opencv_config(path, ep))
+    edge = Edge(opencv_config(path, ep, codec=codec))
     inbox = Inbox()
     with session.open_session(local(connect=(ep,))) as zs, \
             session.subscribe(zs, keys.frame(ROBOT, CAM), inbox, Metrics("t")), \
@@ -138,7 +140,11 @@ def test_opencv_with_a_robot_takes_a_frame_per_robot_obs(video):
     assert len(answered) == 3
     assert [f.obs_seq for f in inbox.of(wire.Frame)] == answered  # one frame per robot obs
     assert answered == list(range(answered[0], answered[0] + 3))
-    assert "encode_ms" in inbox.of(wire.Frame)[0].timings
+    # Only the timings the server reads go on the wire: the codec's own stages (h264's
+    # convert_ms, a learned codec's per-transform times) would cost a thin uplink more
+    # bytes than a SPARC bitstream.
+    for frame in inbox.of(wire.Frame):
+        assert set(frame.timings) == {"encode_ms", "capture_to_edge_ms", "capture_to_send_ms"}
 
 
 def test_a_refresh_request_makes_the_next_frame_a_refresh_frame():

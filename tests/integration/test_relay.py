@@ -70,17 +70,22 @@ def test_a_rate_limited_uplink_queues_then_drops_at_its_bound_and_the_downlink_i
     with relay, session.open_session(local(connect=(edge_ep,))) as edge_side, \
             session.open_session(local(connect=(server_ep,))) as server_side:
         sub = server_side.declare_subscriber(keys.all_frames("r"), on_frame)
+        actions: list[int] = []
+        down_sub = edge_side.declare_subscriber(
+            keys.actions("r"), lambda sample: actions.append(len(sample.payload.to_bytes())))
         pub = edge_side.declare_publisher(keys.frame("r", "cam"))
         down = server_side.declare_publisher(keys.actions("r"))
         probes = 0
-        while not got and probes < 50:  # until both sides' subscriptions are in place
+        while not (got and actions) and probes < 50:  # until every subscription is in place
             pub.put(b"p" * 100)
+            down.put(b"q")
             probes += 1
             time.sleep(0.2)
-        assert got, "no probe crossed the relay"
+        assert got and actions, "no probe crossed the relay"
         time.sleep(0.1)  # the probes have left the link
         with lock:
             got.clear()
+        n_down = relay.counters()["down.forwarded.actions"]
         t0 = time.monotonic()
         for i in range(10):
             pub.put(bytes([i]) * 10_000)
@@ -89,15 +94,43 @@ def test_a_rate_limited_uplink_queues_then_drops_at_its_bound_and_the_downlink_i
         assert wait_for(lambda: len(got) >= 3, timeout=10)
         time.sleep(0.6)  # nothing more comes
         sub.undeclare()
+        down_sub.undeclare()
         c = relay.counters()
     assert [n for _, n in got] == [10_000] * 3
     assert c["up.overflow.frame"] == 7
     assert c["up.bytes.frame"] == 30_000 + 100 * c["up.forwarded.frame"] - 300
-    assert c["down.forwarded.actions"] == 20 and "down.overflow.actions" not in c
+    assert c["down.forwarded.actions"] == n_down + 20 and "down.overflow.actions" not in c
     for i, (t, _) in enumerate(got):
         assert t - t0 >= 0.5 * (i + 1) - 0.01, (i, t - t0)
     assert got[-1][0] - t0 < 1.5 + 1.0
     assert relay.stats()["rates"] == {"up": {"kbit": 160, "queue_bytes": 30_000}}
+
+
+def test_a_message_nobody_on_the_far_side_subscribes_to_never_reaches_the_link():
+    # As Zenoh routes: the robot's telemetry crosses only while the server side listens.
+    edge_ep, server_ep = session.loopback(), session.loopback()
+    frames, telemetry = [], []
+    relay = Relay(local(listen=(edge_ep,)), local(listen=(server_ep,)), robot="r",
+                  rates={"up": RateLimit(kbit=1000, queue_bytes=100_000)})
+    with relay, session.open_session(local(connect=(edge_ep,))) as edge_side, \
+            session.open_session(local(connect=(server_ep,))) as server_side:
+        sub = server_side.declare_subscriber(keys.all_frames("r"), frames.append)
+        frame_pub = edge_side.declare_publisher(keys.frame("r", "cam"))
+        tele_pub = edge_side.declare_publisher(keys.telemetry("r"))
+        assert wait_for(lambda: frame_pub.put(b"f") or bool(frames), timeout=10)
+        for _ in range(5):
+            tele_pub.put(b"t" * 500)
+        time.sleep(0.5)
+        unheard = relay.counters()
+        tele_sub = server_side.declare_subscriber(keys.telemetry("r"), telemetry.append)
+        assert wait_for(lambda: tele_pub.put(b"t" * 500) or bool(telemetry), timeout=10)
+        heard = relay.counters()
+        sub.undeclare()
+        tele_sub.undeclare()
+    assert unheard["up.unsubscribed.telemetry"] >= 5
+    assert "up.forwarded.telemetry" not in unheard and "up.bytes.telemetry" not in unheard
+    assert heard["up.forwarded.telemetry"] >= 1
+    assert unheard["up.forwarded.frame"] >= 1
 
 
 def test_relay_cli_refuses_bad_options(caplog):
