@@ -30,10 +30,18 @@ class ExpertEvalConfig:
     episodes: int = field(default=50, metadata={"help": "episodes (seeds) per task"})
     seed_base: int = field(default=1000, metadata={"help": "first episode seed"})
     json: str | None = field(default=None, metadata={"help": "write the results to this file"})
+    gain: float = field(default=1.0, metadata={
+        "help": "scales the expert's position and orientation gains (1: as the shipped demos)"})
+    delay: int = field(default=0, metadata={
+        "help": "control steps between the state an action is computed from and the step "
+                "it is applied at (a real-time robot's feedback delay)"})
 
     def validate(self) -> None:
         if self.episodes <= 0:
             raise ConfigError(f"episodes must be positive, got {self.episodes}")
+        if not self.gain > 0 or self.delay < 0:
+            raise ConfigError(f"gain must be positive and delay non-negative, got "
+                              f"{self.gain} and {self.delay}")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -51,7 +59,8 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def evaluate_task(task: str, episodes: int, seed_base: int) -> dict:
+def evaluate_task(task: str, episodes: int, seed_base: int, gain: float = 1.0,
+                  delay: int = 0) -> dict:
     from sim_client.envs import make_env
     from sim_client.experts import Expert, run_episode
 
@@ -61,7 +70,7 @@ def evaluate_task(task: str, episodes: int, seed_base: int) -> dict:
     try:
         for seed in tqdm(range(seed_base, seed_base + episodes), desc=f"expert {task}",
                          unit="ep"):
-            ep = run_episode(env, Expert(task, seed), seed)
+            ep = run_episode(env, Expert(task, seed, gain), seed, delay=delay)
             steps.append(ep.steps)
             if ep.success:
                 successes += 1
@@ -77,7 +86,7 @@ def evaluate_task(task: str, episodes: int, seed_base: int) -> dict:
         "mean_steps": sum(steps) / len(steps), "max_steps": max(steps),
         "horizon": env.horizon, "failed_seeds": failed_seeds,
         "seconds": round(seconds, 1), "steps_per_s": round(sum(steps) / seconds, 1),
-        "seed_base": seed_base,
+        "seed_base": seed_base, "gain": gain, "delay": delay,
     }
 
 
@@ -95,7 +104,8 @@ def format_table(results: list[dict]) -> str:
 def run(args: argparse.Namespace) -> int:
     args = dataclass_from_args(ExpertEvalConfig, args)
     tasks = TASKS if args.task == "all" else (args.task,)
-    results = [evaluate_task(t, args.episodes, args.seed_base) for t in tasks]
+    results = [evaluate_task(t, args.episodes, args.seed_base, args.gain, args.delay)
+               for t in tasks]
     print(format_table(results), flush=True)
     if args.json:
         parent = os.path.dirname(os.path.abspath(args.json))

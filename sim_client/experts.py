@@ -10,6 +10,7 @@ their diversity; the same seed always replays the same episode.
 
 from __future__ import annotations
 
+import collections
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -84,9 +85,19 @@ def grasp_yaw(gripper_yaw: float, object_rot: np.ndarray, symmetry: float,
 
 
 class Expert:
-    """Runs a task's phases; ``act(env)`` returns the next 7-D action."""
+    """Runs a task's phases; ``act(env)`` returns the next 7-D action.
 
-    def __init__(self, task: str, seed: int):
+    Position and orientation are steered by proportional control: at ``gain`` 1 an
+    action asks for the whole remaining error in one control step (deadbeat), which
+    converges in a few steps on a robot that acts at once and oscillates on one that
+    acts on state several steps old (a real-time robot behind a network). ``gain``
+    scales both loops (the per-episode speed noise stays) for slower, delay-tolerant
+    demonstrations; the seeds' episodes are otherwise the same."""
+
+    def __init__(self, task: str, seed: int, gain: float = 1.0):
+        if not gain > 0:
+            raise SimError(f"expert gain {gain} must be positive")
+        self.gain_scale = gain
         if task not in _PLANNERS:
             raise SimError(f"no expert for task {task!r}; known: {sorted(_PLANNERS)}")
         self.task = task
@@ -113,7 +124,7 @@ class Expert:
         self.index = 0
         self.phase_steps = 0
         self.replans = 0
-        self.gain = float(self.rng.uniform(0.8, 1.2))
+        self.gain = float(self.rng.uniform(0.8, 1.2)) * self.gain_scale
         self.jitter = float(self.rng.uniform(0.0, 0.06))
 
     def act(self, env: SimEnv) -> np.ndarray:
@@ -134,7 +145,7 @@ class Expert:
         if norm > phase.speed:
             move *= phase.speed / norm
         move = move + self.rng.normal(0.0, self.jitter, 3)
-        turn = rotvec(down_rotation(self.yaw) @ rot.T) / ORI_SCALE
+        turn = rotvec(down_rotation(self.yaw) @ rot.T) / ORI_SCALE * self.gain_scale
         return np.concatenate([np.clip(move, -1, 1), np.clip(turn, -1, 1), [phase.grip]])
 
     MAX_REPLANS = 3
@@ -307,18 +318,26 @@ class Episode:
 
 
 def run_episode(env: SimEnv, expert: Expert, seed: int, record: bool = False,
-                with_images: bool = True, settle: int = 3) -> Episode:
+                with_images: bool = True, settle: int = 3, delay: int = 0) -> Episode:
     """Reset to ``seed`` and let the expert act until success has held ``settle`` steps
-    or the horizon runs out. With ``record`` the episode keeps what a demo needs."""
+    or the horizon runs out. With ``record`` the episode keeps what a demo needs.
+
+    ``delay`` d: each action is computed from the state d steps before it is applied
+    (the robot stands still, gripper open, for the first d steps), the feedback delay
+    a real-time robot has; recording keeps the actions as applied."""
+    if delay < 0:
+        raise SimError(f"delay {delay} must be non-negative")
     env.reset(seed)
     expert.reset(env)
     ep = Episode(seed, False, 0, [], [], [], [])
     held = 0
+    pending: collections.deque[np.ndarray] = collections.deque()
     while ep.steps < env.horizon and held < settle:
         if record:
             ep.observations.append(env.observe(with_images=with_images))
             ep.states.append(env.sim_state())
-        action = expert.act(env)
+        pending.append(expert.act(env))
+        action = pending.popleft() if len(pending) > delay else _still()
         reward = env.step(action)
         ep.steps += 1
         if record:
@@ -327,3 +346,10 @@ def run_episode(env: SimEnv, expert: Expert, seed: int, record: bool = False,
         held = held + 1 if env.success() else 0
     ep.success = held >= settle
     return ep
+
+
+def _still() -> np.ndarray:
+    """Hold position with the gripper open: the robot before its first action arrives."""
+    action = np.zeros(ACTION_DIM)
+    action[6] = OPEN
+    return action

@@ -43,8 +43,13 @@ class RecordConfig:
         "help": "recording processes per task, each on every N-th seed"})
     compression: str = field(default="gzip", metadata={
         "help": "HDF5 compression of the images", "choices": ("gzip", "lzf", "none")})
+    gain: float = field(default=1.0, metadata={
+        "help": "scales the expert's position and orientation gains (1: deadbeat, as the "
+                "shipped demos; 0.3 keeps Stack under an 8-step feedback delay)"})
 
     def validate(self) -> None:
+        if not self.gain > 0:
+            raise ConfigError(f"gain must be positive, got {self.gain}")
         for name in ("episodes", "image_size", "workers"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
@@ -59,7 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def record_task(task: str, writer: DemoWriter, episodes: int, image_size: int,
                 seed_base: int, max_attempts: int, seed_stride: int = 1,
-                position: int = 0) -> dict:
+                position: int = 0, gain: float = 1.0) -> dict:
     """Record ``episodes`` successful demos of ``task`` into ``writer``, trying seeds
     ``seed_base, seed_base + seed_stride, ...``; returns the counts."""
     from sim_client.envs import make_env
@@ -72,7 +77,7 @@ def record_task(task: str, writer: DemoWriter, episodes: int, image_size: int,
     seed = seed_base
     try:
         while kept < episodes and kept + failed < max_attempts:
-            ep = run_episode(env, Expert(task, seed), seed, record=True, with_images=True)
+            ep = run_episode(env, Expert(task, seed, gain), seed, record=True, with_images=True)
             steps += ep.steps
             if ep.success:
                 writer.add(task, env.instruction,
@@ -99,17 +104,17 @@ def record_task(task: str, writer: DemoWriter, episodes: int, image_size: int,
 
 def _record_part(task: str, path: str, meta: dict, compression: str | None, episodes: int,
                  image_size: int, seed_base: int, max_attempts: int, stride: int,
-                 position: int) -> dict:
+                 position: int, gain: float) -> dict:
     """One worker process: its share of the demos, into its own part file."""
     logging.basicConfig(level=logging.WARNING)
     with DemoWriter(path, meta, compression=compression) as w:
         return record_task(task, w, episodes, image_size, seed_base, max_attempts,
-                           seed_stride=stride, position=position)
+                           seed_stride=stride, position=position, gain=gain)
 
 
 def record_parallel(task: str, writer: DemoWriter, workers: int, episodes: int,
                     image_size: int, seed_base: int, max_attempts: int,
-                    compression: str | None) -> dict:
+                    compression: str | None, gain: float = 1.0) -> dict:
     """Split ``episodes`` over ``workers`` processes on interleaved seeds, then merge."""
     shares = [episodes // workers + (k < episodes % workers) for k in range(workers)]
     parts = [f"{writer.path}.part{k}" for k in range(workers)]
@@ -118,7 +123,7 @@ def record_parallel(task: str, writer: DemoWriter, workers: int, episodes: int,
     with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
         futures = [pool.submit(_record_part, task, parts[k], writer.env_args, compression,
                                shares[k], image_size, seed_base + k,
-                               -(-max_attempts // workers), workers, k)
+                               -(-max_attempts // workers), workers, k, gain)
                    for k in range(workers) if shares[k] > 0]
         results = [f.result() for f in futures]
     done = [p for p in parts if os.path.exists(p)]
@@ -152,14 +157,16 @@ def record(args: RecordConfig) -> int:
                 if writer is not None:
                     writer.close()
                 out = args.out.format(task=task) if split else args.out
-                meta = env_args([task] if split else tasks, args.image_size)
+                meta = {**env_args([task] if split else tasks, args.image_size),
+                        "expert_gain": args.gain}
                 writer = DemoWriter(out, meta, compression=compression).__enter__()
             if args.workers == 1:
                 r = record_task(task, writer, args.episodes, args.image_size, args.seed_base,
-                                max_attempts)
+                                max_attempts, gain=args.gain)
             else:
                 r = record_parallel(task, writer, args.workers, args.episodes,
-                                    args.image_size, args.seed_base, max_attempts, compression)
+                                    args.image_size, args.seed_base, max_attempts, compression,
+                                    args.gain)
             results.append(r)
             print(f"{task}: kept {r['kept']} demos, {r['failed']} failed episodes, "
                   f"{r['steps']} steps in {r['seconds']} s ({r['steps_per_s']} steps/s)"

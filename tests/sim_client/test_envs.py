@@ -135,3 +135,30 @@ def test_lift_expert_succeeds(lift):
     ep = run_episode(lift, Expert("lift", 1000), 1000)
     assert ep.success and ep.steps < lift.horizon
     assert lift.success()
+
+
+def test_a_delayed_expert_applies_each_action_delay_steps_late(lift):
+    now = run_episode(lift, Expert("lift", 1000), 1000, record=True, with_images=False)
+    late = run_episode(lift, Expert("lift", 1000), 1000, record=True, with_images=False,
+                       delay=3)
+    still = np.zeros(7)
+    still[6] = -1.0
+    for action in late.actions[:3]:  # nothing has arrived yet: stand still, gripper open
+        np.testing.assert_array_equal(action, still)
+    # The first action computed (from the reset state) is applied three steps later.
+    np.testing.assert_allclose(late.actions[3], now.actions[0], atol=1e-6)
+    with pytest.raises(SimError, match="delay"):
+        run_episode(lift, Expert("lift", 1000), 1000, delay=-1)
+
+
+def test_the_gain_scales_the_experts_orientation_steering(lift):
+    lift.reset(1000)
+    full, half = Expert("lift", 1000), Expert("lift", 1000, gain=0.5)
+    full.reset(lift)
+    half.reset(lift)
+    a, b = full.act(lift), half.act(lift)
+    assert np.all(np.abs(a[3:6]) < 1) and np.any(a[3:6] != 0)  # not clipped, not zero
+    np.testing.assert_allclose(b[3:6], 0.5 * a[3:6], rtol=1e-6)
+    assert half.gain == pytest.approx(0.5 * full.gain)  # the same seed's speed noise
+    with pytest.raises(SimError, match="gain"):
+        Expert("lift", 1000, gain=0)
