@@ -70,8 +70,8 @@ def parse_spec(spec: str) -> tuple[str | None, dict[str, Any]]:
 
 def family(name: str | None, options: Mapping[str, Any]) -> str:
     """The rate ladder a setting is a point of: a learned codec's zoo model less its rung
-    (``sparc-q3`` -> ``sparc``, ``sparc-temporal-q2`` -> ``sparc-temporal``), else the
-    codec's name (``jpeg``; ``none`` for no codec)."""
+    (``sparc-pq1-q1`` -> ``sparc-pq1``, ``sparc-temporal-pq1-q2`` ->
+    ``sparc-temporal-pq1``), else the codec's name (``jpeg``; ``none`` for no codec)."""
     weights = str(options.get("weights", ""))
     if weights:
         return re.sub(r"-q\d+$", "", pathlib.Path(weights).stem)

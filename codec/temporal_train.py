@@ -45,10 +45,10 @@ class TemporalTrainConfig:
         "help": "held-out demo files for the measured figures"})
     backbone: str = field(default="hyperprior", metadata={
         "help": "zoo name of the frozen backbone the prior codes for"})
-    masks_from: list[str] = field(default_factory=lambda: [
-        "sparc-q1", "sparc-q2", "sparc-q3", "sparc-q4"], metadata={
-        "help": "SPARC points (same backbone) whose masks the prior trains on"})
-    unmasked_share: float = field(default=0.2, metadata={
+    masks_from: list[str] = field(default_factory=list, metadata={
+        "help": "SPARC points (same backbone) whose masks the prior trains on (none: the "
+                "plain backbone stream, as the perceptual rungs' priors were trained)"})
+    unmasked_share: float = field(default=1.0, metadata={
         "help": "share of samples coded with no mask (the plain backbone stream)"})
     out: str = field(default="runs/temporal", metadata={"help": "run directory"})
     steps: int = field(default=3000, metadata={"help": "optimizer steps"})

@@ -4,12 +4,12 @@ The rate-distortion of the classical codecs and the learned ladders, per task:
 
     sparc eval-codec --codec jpeg:quality=5 --codec jpeg:quality=20 --codec webp:quality=5 \\
         --codec h264:crf=40 --codec h264:crf=46 --codec h265:crf=40 \\
-        --model hyperprior --model sparc-q3 \\
+        --model perceptual-temporal-q1 --model sparc \\
         --frames data/heldout_*.hdf5 --json results/rd/rd.json --plot results/rd/rd.png
 
 and the learned codecs' masks and where their bits go:
 
-    sparc eval-codec --model hyperprior --model codec/zoo/sparc-q2.safetensors \\
+    sparc eval-codec --model perceptual-q1 --model codec/zoo/sparc-pq1-q1.safetensors \\
         --frames data/heldout_*.hdf5 --json results/eval_codec.json --plot results/eval_codec.png \\
         --maps results/bitmaps
 
@@ -63,7 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--codec", action="append", default=[], metavar="NAME[:K=V,...]",
                         help="a codec setting, as `sparc bench sweep --codec` takes it "
                              "(repeatable): jpeg:quality=10, h264:crf=46, "
-                             "sparc:weights=sparc-q3 ...")
+                             "sparc:weights=sparc-pq1-q1 ...")
     parser.add_argument("--frames", nargs="+", required=True,
                         help="held-out demo files (seeds no training run saw)")
     parser.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy checkpoint")

@@ -17,7 +17,7 @@ is :mod:`codec.sparc_train`.
         --steps 400 --out runs/sparc_warmup
     sparc train codec --stage joint --data data/demos_*.hdf5 --val-data data/heldout_*.hdf5 \\
         --init runs/sparc_warmup --lmbda 0.1 --steps 600 --out runs/sparc_l0.1 \\
-        --ship codec/zoo/sparc-q2.safetensors
+        --ship runs/sparc_l0.1/ship.safetensors
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """`sparc bench sweep`: closed-loop success against bits, for many codec settings.
 
     sparc bench sweep --codec raw --codec h264:crf=46 \\
-        --codec sparc:weights=codec/zoo/sparc-q1.safetensors \\
+        --codec sparc:weights=codec/zoo/sparc-pq1-q1.safetensors \\
         --task all --episodes 30 --workers 2 --out results/sweep
 
 A cell is one (codec setting, task): ``--episodes`` held-out seeds from ``--seed``,
@@ -68,7 +68,7 @@ def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str,
             "max_steps": args.max_steps}
 
 
-QUICK_CODECS = ("none", "jpeg:quality=20", "h264:crf=46", "sparc:weights=sparc-temporal-q3")
+QUICK_CODECS = ("none", "jpeg:quality=20", "h264:crf=46", "sparc:weights=perceptual-temporal-q1")
 QUICK_EPISODES = 3
 DEFAULT_OUT = pathlib.Path("results/sweep")
 

@@ -2,7 +2,7 @@
 
     sparc bench link --quick                                 # 4 codecs at 1 Mbit/s, 100 ms
     sparc bench link --codec none --codec jpeg --codec h264 \\
-        --codec sparc:weights=sparc-temporal-q3 --bandwidth-mbit 0.25 1 5 \\
+        --codec sparc:weights=perceptual-temporal-q1 --bandwidth-mbit 0.25 1 5 \\
         --delay-ms 20 100 --loss-pct 0 2 --episodes 10 --out runs/bench_link
     sparc bench link --codec jpeg --bandwidth-mbit 0.1 5 --bisect   # thinnest uplink
 
@@ -61,7 +61,7 @@ SHAPERS = ("relay", "tbf")
 QUICK = {"episodes": 3, "codec": ["none", "jpeg", "h264", "sparc"],
          "bandwidth_mbit": [1.0], "delay_ms": [100.0], "loss_pct": [0.0]}
 FULL = {"episodes": 10,
-        "codec": ["none", "jpeg", "h264", "sparc", "sparc:weights=sparc-temporal-q3"],
+        "codec": ["none", "jpeg", "h264", "sparc", "sparc:weights=perceptual-temporal-q1"],
         "bandwidth_mbit": [0.25, 1.0, 5.0], "delay_ms": [20.0, 100.0], "loss_pct": [0.0, 2.0]}
 SERVER_PORT_IN_NS = 7447  # the namespace is the server's alone: any port is free there
 

@@ -13,7 +13,7 @@ def test_bench_writes_rows_that_follow_the_mask(tmp_path, capsys):
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     out, png = tmp_path / "bench.json", tmp_path / "bench.png"
-    args = parser.parse_args(["--model", "sparc-q3", "--sizes", "128", "--ratios", "0", "0.5",
+    args = parser.parse_args(["--model", "sparc-pq1-q1", "--sizes", "128", "--ratios", "0", "0.5",
                               "--repeats", "2",
                               "--warmup", "0", "--threads", "1", "--json", str(out),
                               "--plot", str(png)])
@@ -36,7 +36,7 @@ def test_a_temporal_model_is_timed_with_and_without_its_prior(tmp_path):
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     out = tmp_path / "bench.json"
-    args = parser.parse_args(["--model", "sparc-temporal-q3", "--sizes", "128", "--ratios",
+    args = parser.parse_args(["--model", "sparc-temporal-pq1-q1", "--sizes", "128", "--ratios",
                               "0.5", "--repeats", "3", "--warmup", "1", "--threads", "1",
                               "--json", str(out)])
     assert run(args) == 0

@@ -26,9 +26,7 @@ def frame() -> np.ndarray:
 # selector keeps of this frame with room (sparc-pq1-q1, lambda 0.03, masks about 19 %).
 # sparc-pq1-q2 (lambda 0.01) is left out: it masks under 1 % and writes this frame in
 # its backbone's byte count.
-@pytest.mark.parametrize("name, base, share", [("sparc-q3", "hyperprior", 0.8),
-                                               ("sparc-bq1-q1", "hyperprior-q1", 0.8),
-                                               ("sparc-pq1-q1", "perceptual-q1", 0.9),
+@pytest.mark.parametrize("name, base, share", [("sparc-pq1-q1", "perceptual-q1", 0.9),
                                                ("sparc-pq2-q1", "perceptual-q2", 0.5),
                                                ("sparc-pq2-q2", "perceptual-q2", 0.6)])
 def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame, name, base, share):
@@ -49,11 +47,9 @@ def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame, name, base
 
 # The ladder rungs trained at a low rate already code z in few bits, which is most of
 # what the first prior saved: their repeated frame costs about 2/3 of the base's.
-@pytest.mark.parametrize("name, base, ratio", [("sparc-temporal-q3", "sparc-q3", 0.6),
-                                               ("temporal", "hyperprior", 0.6),
+@pytest.mark.parametrize("name, base, ratio", [("temporal", "hyperprior", 0.6),
                                                ("temporal-q1", "hyperprior-q1", 0.75),
                                                ("temporal-q2", "hyperprior-q2", 0.75),
-                                               ("sparc-temporal-bq1-q1", "sparc-bq1-q1", 0.75),
                                                ("perceptual-temporal-q1", "perceptual-q1", 0.8),
                                                ("perceptual-temporal-q2", "perceptual-q2", 0.8),
                                                ("sparc-temporal-pq1-q1", "sparc-pq1-q1", 0.75),

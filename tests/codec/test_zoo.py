@@ -39,11 +39,11 @@ def test_the_shipped_models_hash_to_their_manifests(name):
 
 
 def test_a_temporal_prior_is_not_a_codec_but_composes_one():
-    with pytest.raises(ModelNotFound, match="temporal prior, not a codec.*sparc-temporal-q3"):
-        load("temporal-prior")
-    composed = load("sparc-temporal-q3")
+    with pytest.raises(ModelNotFound, match="temporal prior, not a codec.*sparc-temporal-pq1-q1"):
+        load("temporal-prior-pq1")
+    composed = load("sparc-temporal-pq1-q1")
     assert composed.model.temporal is not None
-    assert composed.weights_hash != load("sparc-q3").weights_hash  # the prior is part of it
+    assert composed.weights_hash != load("sparc-pq1-q1").weights_hash  # the prior is part of it
 
 
 def test_a_saved_model_loads_with_its_hash(saved):

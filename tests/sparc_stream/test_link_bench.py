@@ -61,8 +61,8 @@ def test_quick_is_four_codecs_at_one_mbit_with_their_lockstep_references(tmp_pat
 
 def test_codec_specs_become_daemon_flags():
     assert link_bench.daemon_codec("none") == ("raw", {}, "")
-    assert link_bench.daemon_codec("sparc:weights=sparc-temporal-q3") == (
-        "sparc", {}, "sparc-temporal-q3")
+    assert link_bench.daemon_codec("sparc:weights=sparc-temporal-pq1-q1") == (
+        "sparc", {}, "sparc-temporal-pq1-q1")
     assert link_bench.daemon_codec("h264:crf=30,preset=ultrafast") == (
         "h264", {"crf": "30", "preset": "ultrafast"}, "")
     with pytest.raises(ConfigError, match="unknown codec 'nope'"):
