@@ -300,6 +300,8 @@ class Report:
         self.section(f"bpp to reach {REACH:.0%} of raw-image success", self.reach)
         self.section("Codec latency per component (paper Table 2)", self.latency)
         self.section("Real time against lockstep", self.realtime)
+        self.section("Constrained uplinks (`sparc bench link`)", self.link)
+        self.section("Sweep speed (`sparc bench sweep`)", self.sweep_speed)
         self.section("Offline rate-distortion", self.rate_distortion)
         self.section("SPARC ablations (paper App. B)", self.ablations)
         self.section("Backbone ladder: held-out curve against training steps", self.backbones)
@@ -470,9 +472,9 @@ class Report:
         return blocks
 
     def demo_table(self) -> list[str | Table]:
-        rels = self.glob("demo_*.json")
+        rels = self.glob("demo_*.json") + self.glob("realtime/*.json")
         if not rels:
-            raise NotMeasured(f"{self.shown}/demo_*.json: none")
+            raise NotMeasured(f"{self.shown}/demo_*.json, {self.shown}/realtime/*.json: none")
         rows, sources, notes = [], [], []
         for rel in rels:
             try:
@@ -534,16 +536,115 @@ class Report:
         return [Table(["task", *(heading(c) for c in columns)], rows), *notes,
                 self.commands([s for s, _ in reports])]
 
+    def sweep_speed(self) -> list[str | Table]:
+        rels = self.glob("sweep_speed/*.json")
+        if not rels:
+            return [self.not_measured(NotMeasured(f"{self.shown}/sweep_speed/*.json: none"))]
+        return self.guarded(lambda: self.speed_table(rels))
+
+    def speed_table(self, rels: list[str]) -> list[str | Table]:
+        srcs = sorted((self.load(rel) for rel in rels), key=lambda s: s.get("workers"))
+        one = next((s for s in srcs if s.get("workers") == 1), None)
+        rows: list[list[Cell]] = []
+        for src in srcs:
+            rate = src.fig("episodes_per_minute", fmt=".1f")
+            base = one.fig("episodes_per_minute", fmt=".1f") if one else None
+            rows.append([(src.name(),), (src.fig("workers"),), (src.fig("episodes_this_run"),),
+                         (src.fig("wall_s_this_run", fmt=".1f"),), (rate,),
+                         (computed("ratio", rate, base, fmt=".2f"), "×") if base else (None,)])
+        return ["Episodes per minute of one sweep cell with 1 and with more worker processes "
+                "(each episode one torch thread), and the speed-up over 1 worker:",
+                Table(["file", "workers", "episodes", "wall s", "episodes / min",
+                       "× 1 worker"], rows), self.commands(srcs)]
+
+    def per_file(self, rels: list[str], missing: str,
+                 build: Callable[[str], list[str | Table]]) -> list[str | Table]:
+        """``build(rel)``'s blocks for each file (guarded), or one "not measured" line
+        saying ``missing`` when there is none."""
+        if not rels:
+            return [self.not_measured(NotMeasured(missing))]
+        blocks: list[str | Table] = []
+        for rel in rels:
+            blocks += self.guarded(lambda rel=rel: build(rel))
+        return blocks
+
+    def link(self) -> list[str | Table]:
+        return self.per_file(self.glob("link/*.json"), f"{self.shown}/link/*.json: none",
+                             self.link_tables)
+
+    def link_tables(self, rel: str) -> list[str | Table]:
+        src = self.load(rel)
+        rows = src.rows("rows")
+        head = ["codec", "mode", "uplink Mbit/s", "one-way ms", "loss %", "success",
+                "Wilson 95 %", "obs→action p50 ms", "p95 ms", "stalls / steps",
+                "uplink kbit/s used", "frames sent / received / dropped"]
+        table: list[list[Cell]] = []
+        for i in range(len(rows)):
+            r = ("rows", i)
+            lo, hi = src.interval(r, ".2f")
+            table.append([
+                (src.fig(*r, "codec"),), (src.fig(*r, "run_mode"),),
+                (src.opt(*r, "bandwidth_mbit", fmt="g") or "unlimited",),
+                (src.fig(*r, "delay_ms", fmt="g"),), (src.fig(*r, "loss_pct", fmt="g"),),
+                (src.fig(*r, "successes"), "/", src.fig(*r, "episodes")), (lo, "–", hi),
+                (src.opt(*r, "obs_to_action_p50_ms", fmt=".0f"),),
+                (src.opt(*r, "obs_to_action_p95_ms", fmt=".0f"),),
+                (src.fig(*r, "stalls"), " / ", src.fig(*r, "steps")),
+                (src.opt(*r, "up_kbit_s", fmt=".1f"),),
+                (src.fig(*r, "frames_sent"), " / ", src.fig(*r, "frames_received"), " / ",
+                 src.fig(*r, "frames_dropped"))])
+        blocks: list[str | Table] = [
+            f"### `{src.shown}`",
+            f"Every codec in real time (the 20 Hz wall clock, the async action queue) "
+            f"through the relay's emulated uplink, and in lockstep on an unshaped one (its "
+            f"reference); uplink kbit/s used: everything the robot side put on the link "
+            f"(frames, observations, anything subscribed across it) over the episodes' wall "
+            f"time. Shaper: `{src.get('shaper')}`.",
+            Table(head, table)]
+        blocks += self.thinnest_table(src)
+        png = self.root / pathlib.PurePosixPath(rel).with_suffix(".png")
+        if png.exists():  # the bench's own plot of the same rows
+            self.plots[rel] = png
+            blocks.append(f"![success and latency against the uplink]({{plot:{rel}}})")
+        return [*blocks, self.commands([src])]
+
+    def thinnest_table(self, src: Source) -> list[str | Table]:
+        entries = src.items("thinnest", kind=list)
+        families = {src.get("rows", i, "codec"): src.get("rows", i, "family")
+                    for i in range(len(src.rows("rows")))}
+        figs = [src.opt("thinnest", i, "thinnest_mbit", fmt="g") for i in range(len(entries))]
+        sparc = {}
+        for i, fig in enumerate(figs):
+            key = (src.get("thinnest", i, "delay_ms"), src.get("thinnest", i, "loss_pct"))
+            if fig is not None and str(families.get(src.get("thinnest", i, "codec"), "")
+                                       ).startswith(SPARC_PREFIX):
+                if key not in sparc or fig.value < sparc[key].value:
+                    sparc[key] = fig
+        rows: list[list[Cell]] = []
+        for i, fig in enumerate(figs):
+            t = ("thinnest", i)
+            ref = sparc.get((src.get(*t, "delay_ms"), src.get(*t, "loss_pct")))
+            rows.append([
+                (src.fig(*t, "codec"),), (src.fig(*t, "delay_ms", fmt="g"),),
+                (src.fig(*t, "loss_pct", fmt="g"),),
+                (src.opt(*t, "lockstep_success_rate", fmt=".0f", scale=100),),
+                (fig,) if fig is not None else ("none of the rates measured",),
+                (src.opt(*t, "widest_failing_mbit", fmt="g"),),
+                (computed("ratio", fig, ref, fmt=".2f"), "×") if fig is not None and ref
+                else (None,)])
+        return [f"The thinnest uplink from which up every measured rate keeps real-time "
+                f"success within {src.get('within_points'):g} points of the codec's lockstep "
+                f"success (`--bisect` adds rates between the thinnest passing and the widest "
+                f"failing one), and that rate over the thinnest of a SPARC family "
+                f"(`{SPARC_PREFIX}…`) at the same delay and loss:",
+                Table(["codec", "one-way ms", "loss %", "lockstep success %",
+                       "thinnest uplink Mbit/s", "widest failing Mbit/s", "× SPARC's"], rows)]
+
     def rate_distortion(self) -> list[str | Table]:
         rels = [r for r in ["eval_codec.json", *self.glob("rd/*.json")]
                 if (self.root / r).exists()]
-        if not rels:
-            return [self.not_measured(NotMeasured(
-                f"{self.shown}/eval_codec.json, {self.shown}/rd/*.json: none"))]
-        blocks: list[str | Table] = []
-        for rel in rels:
-            blocks += self.guarded(lambda rel=rel: self.rd_tables(rel))
-        return blocks
+        return self.per_file(rels, f"{self.shown}/eval_codec.json, {self.shown}/rd/*.json: "
+                             "none", self.rd_tables)
 
     def rd_tables(self, rel: str) -> list[str | Table]:
         src = self.load(rel)
@@ -694,7 +795,33 @@ class Report:
         self.plots["backbone_curve"] = path
 
     def experts(self) -> list[str | Table]:
-        return self.guarded(self.experts_table)
+        blocks = self.guarded(self.experts_table)
+        rels = self.glob("experts_delay/*.json")
+        if rels:
+            blocks += ["### Under a feedback delay (`sparc experts --gain G --delay D`)"]
+            blocks += self.guarded(lambda: self.experts_delay_table(rels))
+        return blocks
+
+    def experts_delay_table(self, rels: list[str]) -> list[str | Table]:
+        srcs = [self.load(rel) for rel in rels]
+        entries = [(src, i) for src in srcs for i in range(len(src.rows("results")))]
+        entries.sort(key=lambda e: (e[0].get("results", e[1], "task"),
+                                    -e[0].get("results", e[1], "gain"),
+                                    e[0].get("results", e[1], "delay")))
+        rows = []
+        for src, i in entries:
+            r = ("results", i)
+            lo, hi = src.interval(r, ".3f")
+            rows.append([(src.items(*r, "task", kind=str),), (src.fig(*r, "gain", fmt="g"),),
+                         (src.fig(*r, "delay"),),
+                         (src.fig(*r, "successes"), "/", src.fig(*r, "episodes")),
+                         (lo, "–", hi), (src.opt(*r, "mean_steps", fmt=".1f"),),
+                         (src.opt(*r, "horizon"),), (src.name(),)])
+        return ["Each action applied `delay` control steps after the state it was computed "
+                "from (a real-time robot's feedback delay); `gain` scales the expert's "
+                "position and orientation gains (1: the deadbeat law of the shipped demos).",
+                Table(["task", "gain", "delay (steps)", "success", "Wilson 95 %", "mean steps",
+                       "horizon", "file"], rows), self.commands(srcs)]
 
     def experts_table(self) -> list[str | Table]:
         src = self.load("experts.json")

@@ -98,7 +98,8 @@ def test_every_number_of_the_committed_report_comes_from_a_json_file(tmp_path):
     for title in ("Closed-loop success against bpp", "bpp to reach 95% of raw-image success",
                   "Codec latency per component", "Real time against lockstep",
                   "Offline rate-distortion", "SPARC ablations (paper App. B)",
-                  "Backbone ladder: held-out curve against training steps", "Scripted experts"):
+                  "Backbone ladder: held-out curve against training steps", "Scripted experts",
+                  "Constrained uplinks (`sparc bench link`)", "Sweep speed (`sparc bench sweep`)"):
         assert f"## {title}" in text
     assert "not measured" not in text
     assert "results/sweep_shipped/sweep.json" in text
@@ -167,6 +168,59 @@ def test_new_rd_format_per_task_and_computed_intervals_trace(tmp_path):
     assert "| sparc | 0.0900 (2.00×, `sparc`) |" in text
     assert "| jpeg | 0.3100 (6.89×, `jpeg:quality=5`) |" in text
     assert "not measured" in text  # no bench, demos, rtc, experts here: said, not raised
+
+
+def _link_row(codec, family, mode, mbit, k, p50):
+    return {"codec": codec, "family": family, "run_mode": mode, "bandwidth_mbit": mbit,
+            "delay_ms": 0.0 if mode == "lockstep" else 100.0, "loss_pct": 0.0, "episodes": 10,
+            "successes": k, "success_rate": k / 10, "wilson_lo": 0.5, "wilson_hi": 1.0,
+            "obs_to_action_p50_ms": p50, "obs_to_action_p95_ms": p50 * 1.5, "stalls": 3,
+            "steps": 400, "up_kbit_s": 12.5, "frames_sent": 90, "frames_received": 88,
+            "frames_dropped": 2}
+
+
+def test_link_section_gives_each_codecs_thinnest_uplink_against_sparcs(tmp_path):
+    root = tmp_path / "results"
+    rows = [_link_row("jpeg:quality=1", "jpeg", "lockstep", None, 10, 90.0),
+            _link_row("jpeg:quality=1", "jpeg", "realtime", 0.2, 10, 300.0),
+            _link_row("sparc", "sparc", "lockstep", None, 10, 80.0),
+            _link_row("sparc", "sparc", "realtime", 0.04, 10, 400.0),
+            _link_row("none", "none", "lockstep", None, 10, 70.0),
+            _link_row("none", "none", "realtime", 5.0, 2, 3000.0)]
+    thinnest = [{"codec": "jpeg:quality=1", "delay_ms": 100.0, "loss_pct": 0.0,
+                 "lockstep_success_rate": 1.0, "thinnest_mbit": 0.2, "widest_failing_mbit": 0.1},
+                {"codec": "none", "delay_ms": 100.0, "loss_pct": 0.0,
+                 "lockstep_success_rate": 1.0, "thinnest_mbit": None,
+                 "widest_failing_mbit": 5.0},
+                {"codec": "sparc", "delay_ms": 100.0, "loss_pct": 0.0,
+                 "lockstep_success_rate": 1.0, "thinnest_mbit": 0.04,
+                 "widest_failing_mbit": 0.02}]
+    _write(root / "link" / "link.json", {"argv": ["sparc", "bench", "link"], "shaper": "relay",
+                                         "within_points": 5.0, "rows": rows,
+                                         "thinnest": thinnest})
+    report = Report(root, "results").build()
+    text = report.write(tmp_path / "docs" / "RESULTS.md", tmp_path / "docs" / "results")
+    assert report.problems == []
+    assert assert_traced(report, text, root) > 50
+    assert "## Constrained uplinks (`sparc bench link`)" in text
+    assert "| jpeg:quality=1 | 100 | 0 | 100 | 0.2 | 0.1 | 5.00× |" in text
+    assert "| sparc | 100 | 0 | 100 | 0.04 | 0.02 | 1.00× |" in text
+    assert "| none | 100 | 0 | 100 | none of the rates measured | 5 | – |" in text
+    assert "| none | lockstep | unlimited | 0 | 0 | 10/10 |" in text
+
+
+def test_sweep_speed_gives_the_speed_up_over_one_worker(tmp_path):
+    root = tmp_path / "results"
+    for workers, wall, rate in ((1, 40.0, 45.0), (2, 22.0, 81.0)):
+        _write(root / "sweep_speed" / f"workers{workers}.json", {
+            "argv": ["sparc", "bench", "sweep"], "workers": workers, "episodes_this_run": 30,
+            "wall_s_this_run": wall, "episodes_per_minute": rate})
+    report = Report(root, "results").build()
+    text = report.write(tmp_path / "docs" / "RESULTS.md", tmp_path / "docs" / "results")
+    assert report.problems == []
+    assert assert_traced(report, text, root) >= 10
+    assert "| workers1.json | 1 | 30 | 40.0 | 45.0 | 1.00× |" in text
+    assert "| workers2.json | 2 | 30 | 22.0 | 81.0 | 1.80× |" in text
 
 
 def test_missing_and_malformed_files_are_error_lines_not_tracebacks(tmp_path, capsys):
