@@ -811,12 +811,9 @@ class Report:
         rows = []
         for src, i in entries:
             r = ("results", i)
-            lo, hi = src.interval(r, ".3f")
-            rows.append([(src.items(*r, "task", kind=str),), (src.fig(*r, "gain", fmt="g"),),
-                         (src.fig(*r, "delay"),),
-                         (src.fig(*r, "successes"), "/", src.fig(*r, "episodes")),
-                         (lo, "–", hi), (src.opt(*r, "mean_steps", fmt=".1f"),),
-                         (src.opt(*r, "horizon"),), (src.name(),)])
+            task, *cells = self.expert_cells(src, r)
+            rows.append([task, (src.fig(*r, "gain", fmt="g"),), (src.fig(*r, "delay"),),
+                         *cells, (src.name(),)])
         return ["Each action applied `delay` control steps after the state it was computed "
                 "from (a real-time robot's feedback delay); `gain` scales the expert's "
                 "position and orientation gains (1: the deadbeat law of the shipped demos).",
@@ -825,16 +822,18 @@ class Report:
 
     def experts_table(self) -> list[str | Table]:
         src = self.load("experts.json")
-        rows = []
-        for i, _ in enumerate(src.rows("results")):
-            lo, hi = src.interval(("results", i), ".3f")
-            rows.append([(src.items("results", i, "task", kind=str),),
-                         (src.fig("results", i, "successes"), "/",
-                          src.fig("results", i, "episodes")),
-                         (lo, "–", hi), (src.opt("results", i, "mean_steps", fmt=".1f"),),
-                         (src.opt("results", i, "horizon"),)])
+        rows = [self.expert_cells(src, ("results", i))
+                for i, _ in enumerate(src.rows("results"))]
         return [Table(["task", "success", "Wilson 95 %", "mean steps", "horizon"], rows),
                 self.commands([src])]
+
+    @staticmethod
+    def expert_cells(src: Source, r: tuple) -> list[Cell]:
+        """Task, success, Wilson interval, mean steps and horizon of one `sparc experts` row."""
+        lo, hi = src.interval(r, ".3f")
+        return [(src.items(*r, "task", kind=str),),
+                (src.fig(*r, "successes"), "/", src.fig(*r, "episodes")),
+                (lo, "–", hi), (src.opt(*r, "mean_steps", fmt=".1f"),), (src.opt(*r, "horizon"),)]
 
     # -- output --------------------------------------------------------------------------
     def header(self) -> list[str]:
