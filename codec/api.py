@@ -47,6 +47,16 @@ class CorruptPayload(CodecError):
     """The bitstream could not be decoded (truncated or garbage bytes)."""
 
 
+def outcome(fn, *args):
+    """``fn(*args)``, or the exception it raised: the batch calls of one observation's
+    cameras (``codec.streams.encode_cameras``) hand each camera's error to the caller,
+    whose message boundary logs and counts it, instead of losing the other cameras."""
+    try:
+        return fn(*args)
+    except Exception as e:  # noqa: BLE001  returned, and handled by the caller
+        return e
+
+
 def check_image(image: np.ndarray, multiple: int = 1) -> np.ndarray:
     """Validate an HxWx3 uint8 image; ``multiple`` is the size granularity the codec needs."""
     if not isinstance(image, np.ndarray):

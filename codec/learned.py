@@ -14,9 +14,11 @@ one codes every frame after a refresh from the previous frame's decoded z and y)
 from __future__ import annotations
 
 import collections
+import dataclasses
 import struct
 import time
 import zlib
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -28,6 +30,7 @@ from codec.api import (
     StreamDecoder,
     StreamEncoder,
     check_image,
+    outcome,
 )
 from codec.models import SIZE_MULTIPLE, hyper_shape
 from codec.sparc import CodingState, TemporalContext, masked_y_hat
@@ -58,6 +61,102 @@ def _ratio_code(mask_ratio: float | None) -> int:
     if not 0.0 <= float(mask_ratio) <= 1.0:
         raise InputError(f"mask_ratio must be in [0, 1], got {mask_ratio}")
     return int(round(float(mask_ratio) * 10000))
+
+
+def analyse(model, images: Sequence[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """The analysis transforms of a batch of checked, same-sized images: y, z (one row per
+    image) and each image's share of their wall time. Off the deterministic path: only the
+    encoder computes y and z, and it sends their symbols."""
+    t0 = time.perf_counter()
+    # Contiguous (NCHW): a channels-last view would pick other convolution kernels.
+    x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous().float() / 255.0
+    with torch.no_grad():
+        y = model.backbone.g_a(x)
+        t1 = time.perf_counter()
+        z = model.backbone.h_a(y)
+    t2 = time.perf_counter()
+    n = len(images)
+    return y, z, {"main_enc_ms": (t1 - t0) * 1e3 / n, "hyper_enc_ms": (t2 - t1) * 1e3 / n,
+                  "batch": float(n)}
+
+
+@dataclasses.dataclass
+class _Pending:
+    """A frame decoded up to the synthesis transform (SparcDecoder._entropy_decode)."""
+
+    frame: Frame
+    state: CodingState
+    symbols: np.ndarray
+    z_symbols: np.ndarray
+    y_hat: torch.Tensor
+    timings: dict
+
+
+def encode_batch(encoders: Sequence[SparcEncoder], images: Sequence[np.ndarray],
+                 state: np.ndarray | None) -> list[Frame | Exception]:
+    """One observation's cameras through one batch of the analysis transforms; the
+    entropy coding and each stream's state stay per camera. Encoders must share one
+    model. A camera whose image is refused gets its error in its place, the rest are
+    coded; the frames are those ``encode`` would write (test)."""
+    if len({id(e.model) for e in encoders}) > 1:
+        raise InputError("batched encoders must share one model")
+    out: list[Frame | Exception] = []
+    checked: dict[int, np.ndarray] = {}
+    for i, image in enumerate(images):
+        try:
+            checked[i] = check_image(image, SIZE_MULTIPLE)
+        except InputError as e:
+            out.append(e)
+        else:
+            out.append(None)
+    shapes = {im.shape for im in checked.values()}
+    if len(shapes) > 1:  # cameras of different sizes: one batch per size
+        for i in checked:
+            out[i] = outcome(encoders[i].encode, checked[i], state)
+        return out
+    if checked:
+        got = outcome(analyse, encoders[0].model, list(checked.values()))
+        if isinstance(got, Exception):
+            for i in checked:
+                out[i] = got
+            return out
+        ys, zs, t = got
+        for row, i in enumerate(checked):
+            out[i] = outcome(encoders[i]._code, checked[i], state, ys, zs, t, row)
+    return out
+
+
+def decode_batch(decoders: Sequence[SparcDecoder], frames: Sequence[Frame],
+                 state: np.ndarray | None) -> list[np.ndarray | Exception]:
+    """One observation's frames decoded per camera up to the synthesis transform, then
+    synthesized as one batch. A frame that fails gets its error in its place (its stream
+    is left as ``decode`` leaves it on that error); the images are those ``decode``
+    gives (test)."""
+    if len({id(d.model) for d in decoders}) > 1:
+        raise InputError("batched decoders must share one model")
+    out: list[np.ndarray | Exception] = []
+    pending: dict[int, _Pending] = {}
+    for i, (dec, frame) in enumerate(zip(decoders, frames, strict=True)):
+        got = outcome(dec._entropy_decode, frame, state)
+        out.append(got if isinstance(got, Exception) else None)
+        if not isinstance(got, Exception):
+            pending[i] = got
+    by_shape: dict[tuple, list[int]] = collections.defaultdict(list)
+    for i, p in pending.items():
+        by_shape[tuple(p.y_hat.shape)].append(i)
+    for rows in by_shape.values():
+        t0 = time.perf_counter()
+        try:
+            images = decoders[rows[0]].model.synthesize(
+                torch.cat([pending[i].y_hat for i in rows]))
+        except Exception as e:  # noqa: BLE001  handed to the caller, per camera
+            for i in rows:
+                out[i] = e
+            continue
+        ms = (time.perf_counter() - t0) * 1e3 / len(rows)
+        for row, i in enumerate(rows):
+            out[i] = decoders[i]._finish(pending[i], images[row], ms)
+    return out
 
 
 class _Memory:
@@ -122,17 +221,18 @@ class SparcEncoder(_Learned, StreamEncoder):
 
     def encode(self, image: np.ndarray, state: np.ndarray | None = None) -> Frame:
         image = check_image(image, SIZE_MULTIPLE)
+        return self._code(image, state, *analyse(self.model, [image]))
+
+    def _code(self, image: np.ndarray, state: np.ndarray | None, ys: torch.Tensor,
+              zs: torch.Tensor, analysis: dict[str, float], index: int = 0) -> Frame:
+        """Code one camera's frame from its row ``index`` of the analysis transforms'
+        output (a batch of one camera, or of all the cameras of one observation)."""
         seq, refresh = self._next()
         if refresh:
             self.memory.clear()
             self.context = None
-        t = {}
-        t0 = time.perf_counter()
-        x = torch.from_numpy(image).permute(2, 0, 1).unsqueeze(0).float() / 255.0
-        with torch.no_grad():
-            y = self.model.backbone.g_a(x)
-            t1 = time.perf_counter()
-            z = self.model.backbone.h_a(y)
+        t = dict(analysis)
+        y, z = ys[index:index + 1], zs[index:index + 1]
         t2 = time.perf_counter()
         eb = self.model.backbone.entropy_bottleneck
         gc = self.model.backbone.gaussian_conditional
@@ -164,10 +264,10 @@ class SparcEncoder(_Learned, StreamEncoder):
             _TEMPORAL if ctx is not None else 0)
         header = _HEADER.pack(PAYLOAD_VERSION, flags, self.ratio_code, len(z_bytes),
                               zlib.crc32(z_bytes + y_bytes))
-        t.update(main_enc_ms=(t1 - t0) * 1e3, hyper_enc_ms=(t2 - t1) * 1e3,
-                 hyper_entropy_enc_ms=(t3 - t2) * 1e3, entropy_enc_ms=(t5 - t4) * 1e3,
+        t.update(hyper_entropy_enc_ms=(t3 - t2) * 1e3, entropy_enc_ms=(t5 - t4) * 1e3,
                  coded_symbols=float(keep.sum()), total_symbols=float(keep.size),
-                 encode_ms=(t5 - t0) * 1e3)
+                 encode_ms=analysis["main_enc_ms"] + analysis["hyper_enc_ms"]
+                 + (t5 - t2) * 1e3)
         # The model id (long: it spells the training lineage) rides on refresh frames, which
         # every stream and every decoder start from; the weights hash, on every frame, is
         # what refuses a mismatched decoder in between.
@@ -194,6 +294,14 @@ class SparcDecoder(_Learned, StreamDecoder):
         self.context = None
 
     def decode(self, frame: Frame, state: np.ndarray | None = None) -> np.ndarray:
+        pending = self._entropy_decode(frame, state)
+        t0 = time.perf_counter()
+        image = self.model.synthesize(pending.y_hat)[0]
+        return self._finish(pending, image, (time.perf_counter() - t0) * 1e3)
+
+    def _entropy_decode(self, frame: Frame, state: np.ndarray | None) -> _Pending:
+        """Everything of a decode up to the synthesis transform: check the frame, decode
+        its bits, derive the coding state. The stream's memory is not touched yet."""
         self.check_frame(frame)
         version, flags, ratio_code, z_len, crc = self._header(frame.payload)
         body = frame.payload[_HEADER.size:]
@@ -238,15 +346,20 @@ class SparcDecoder(_Learned, StreamDecoder):
         symbols[keep] = gc.decompress(body[z_len:], cs.indexes.reshape(-1)[keep],
                                       self._offsets(cs, keep))
         t3 = time.perf_counter()
-        image = self.model.synthesize(masked_y_hat(symbols, cs.means, cs.mask))
-        t4 = time.perf_counter()
-        self.memory.push(cs.u)
-        self._keep(symbols, cs, z_sym)
-        self._last_seq = frame.seq
-        self.last_state = cs
-        self.last_symbols = symbols.reshape(cs.mask.shape)  # what codec.allocation charges
         t.update(hyper_entropy_dec_ms=(t1 - t0) * 1e3, entropy_dec_ms=(t3 - t2) * 1e3,
-                 main_dec_ms=(t4 - t3) * 1e3, decode_ms=(t4 - t0) * 1e3)
+                 decode_ms=(t3 - t0) * 1e3)
+        return _Pending(frame, cs, symbols, z_sym, masked_y_hat(symbols, cs.means, cs.mask), t)
+
+    def _finish(self, pending: _Pending, image: np.ndarray, synthesis_ms: float) -> np.ndarray:
+        """Commit a decoded frame to the stream's memory once its image exists."""
+        cs = pending.state
+        self.memory.push(cs.u)
+        self._keep(pending.symbols, cs, pending.z_symbols)
+        self._last_seq = pending.frame.seq
+        self.last_state = cs
+        self.last_symbols = pending.symbols.reshape(cs.mask.shape)  # what allocation charges
+        t = pending.timings
+        t.update(main_dec_ms=synthesis_ms, decode_ms=t["decode_ms"] + synthesis_ms)
         self.last_timings = t
         return image
 

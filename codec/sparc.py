@@ -174,10 +174,12 @@ class SPARC(nn.Module):
         return means.double().numpy().reshape(-1), indexes.reshape(-1)
 
     def synthesize(self, y_hat: torch.Tensor) -> np.ndarray:
-        """y_hat (1, M, h, w) -> HxWx3 uint8, on the deterministic path."""
+        """y_hat (B, M, h, w) -> (B, H, W, 3) uint8, on the deterministic path. Each image
+        is computed on its own there (no oneDNN), so a batch gives the very pixels that
+        one call per image gives (test)."""
         with deterministic():
             x_hat = self.backbone.g_s(y_hat).clamp(0, 1)
-        return (x_hat[0].permute(1, 2, 0).numpy() * 255.0 + 0.5).astype(np.uint8)
+        return (x_hat.permute(0, 2, 3, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
 
     def reconstruct(self, image: np.ndarray, memory: torch.Tensor | None = None,
                     state: np.ndarray | None = None, camera: int = 0,
@@ -191,7 +193,7 @@ class SPARC(nn.Module):
         eb, gc = self.backbone.entropy_bottleneck, self.backbone.gaussian_conditional
         z_hat = eb.dequantize(eb.symbols(z))
         cs = self.coding_state(z_hat, memory, state, camera, mask_ratio)
-        return self.synthesize(masked_y_hat(gc.symbols(y, cs.means), cs.means, cs.mask)), cs
+        return self.synthesize(masked_y_hat(gc.symbols(y, cs.means), cs.means, cs.mask))[0], cs
 
     def analyze(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Encoder side only: x (1, 3, H, W) -> (y, z). Need not be deterministic."""

@@ -29,12 +29,14 @@ import re
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
+import numpy as np
 import yaml
 
-from codec.api import CodecError, StreamDecoder, StreamEncoder
+from codec.api import CodecError, StreamDecoder, StreamEncoder, outcome
 from codec.registry import _classes
 from sparc_stream.config import ConfigError
 from sparc_stream.types import CAMERAS
+from sparc_stream.wire import Frame
 
 log = logging.getLogger(__name__)
 
@@ -145,3 +147,39 @@ def open_decoders(name: str, cameras: Iterable[str], options: Mapping[str, Any] 
                   weights: str = "") -> dict[str, StreamDecoder]:
     """One stream decoder of codec ``name`` per camera; options the decoder lacks refused."""
     return _open(_classes(name)[1], name, cameras, options or {}, weights)
+
+
+def _batchable(streams: list) -> bool:
+    """Learned streams sharing one model (as `_open` builds them) batch their transforms."""
+    from codec.learned import SparcDecoder, SparcEncoder  # torch: only for learned codecs
+
+    return (len(streams) > 1 and all(isinstance(s, (SparcEncoder, SparcDecoder))
+                                     for s in streams)
+            and len({id(s.model) for s in streams}) == 1)
+
+
+def encode_cameras(encoders: Mapping[str, StreamEncoder], images: Mapping[str, np.ndarray],
+                   state: np.ndarray | None) -> dict[str, Frame | Exception]:
+    """The frames of one observation's cameras (``images``' keys), each camera's error in
+    its place: learned streams go through one batch of the analysis transforms
+    (:func:`codec.learned.encode_batch`), any other codec one camera at a time."""
+    return _per_observation(encoders, images, state, "encode_batch", "encode")
+
+
+def decode_cameras(decoders: Mapping[str, StreamDecoder], frames: Mapping[str, Frame],
+                   state: np.ndarray | None) -> dict[str, np.ndarray | Exception]:
+    """The images of one observation's frames, each camera's error in its place: learned
+    streams synthesize as one batch (:func:`codec.learned.decode_batch`)."""
+    return _per_observation(decoders, frames, state, "decode_batch", "decode")
+
+
+def _per_observation(streams: Mapping[str, Any], items: Mapping[str, Any],
+                     state: np.ndarray | None, batch: str, method: str) -> dict[str, Any]:
+    cams = list(items)
+    chosen = [streams[c] for c in cams]
+    if _batchable(chosen):
+        from codec import learned
+
+        out = getattr(learned, batch)(chosen, [items[c] for c in cams], state)
+        return dict(zip(cams, out, strict=True))
+    return {c: outcome(getattr(streams[c], method), items[c], state) for c in cams}

@@ -9,10 +9,12 @@ The contract between robot, edge and server (the sim client codes against it too
   both subscribe to obs (both ends need the state: SPARC's mask selector is
   conditioned on it).
 * The edge encodes each camera frame of obs ``seq`` with that obs's state, one
-  stream encoder per camera, and publishes a ``Frame`` on
-  ``sparc/<robot>/frame/<camera>`` with ``obs_seq = seq``, ``capture_ns`` of the
-  raw frame, and in ``timings`` (ms) the three the server reads: ``encode_ms`` (the
-  whole encode call), ``capture_to_edge_ms`` (capture -> edge receive) and
+  stream encoder per camera (the frames of one observation queued together go
+  through a learned codec's transforms as one batch: ``codec.streams.encode_cameras``),
+  and publishes a ``Frame`` on ``sparc/<robot>/frame/<camera>`` with
+  ``obs_seq = seq``, ``capture_ns`` of the raw frame, and in ``timings`` (ms) the
+  three the server reads: ``encode_ms`` (the camera's share of the encode call),
+  ``capture_to_edge_ms`` (capture -> edge receive) and
   ``capture_to_send_ms`` (capture -> publish; the server subtracts it from its own
   receive time to get the network time). The codec's own stages stay off the wire
   (on a thin uplink they cost more bytes than SPARC's bitstream; `sparc bench codec`
@@ -59,7 +61,7 @@ import time
 import numpy as np
 
 from codec.api import CodecError, StreamEncoder
-from codec.streams import open_encoders
+from codec.streams import encode_cameras, open_encoders
 from edge.pairing import Job, Pairer
 from edge.sources import OpenCVSource, SourceError
 from sparc_stream import keys, session, wire
@@ -245,43 +247,71 @@ class EdgeDaemon:
         while not stop.is_set():
             with self._wake:
                 self._wake.wait_for(lambda: self._jobs or stop.is_set(), timeout=EXPIRE_EVERY_S)
-                job = self._jobs.popleft() if self._jobs else None
-            if job is not None:
-                self._encode(job)
+                jobs = self._take_observation()
+            if jobs:
+                self._encode(jobs)
             if time.perf_counter() >= next_expire:
                 self._expire()
                 next_expire = time.perf_counter() + EXPIRE_EVERY_S
 
-    def _encode(self, job: Job) -> None:
-        cam, enc, m = job.camera, self._encoders[job.camera], self.metrics
-        if time.time_ns() - job.capture_ns > self.cfg.max_frame_age_s * 1e9:
-            # It aged waiting for the encoder; the encoder never saw it, so the stream holds.
-            m.drop(f"stale.{cam}")
+    def _take_observation(self) -> list[Job]:
+        """The oldest queued job and those queued with it for the same observation, one
+        per camera: they go through the encoder's transforms as one batch. Call locked."""
+        if not self._jobs:
+            return []
+        jobs = [self._jobs.popleft()]
+        while (self._jobs and self._jobs[0].obs.seq == jobs[0].obs.seq
+               and self._jobs[0].camera not in {j.camera for j in jobs}):
+            jobs.append(self._jobs.popleft())
+        return jobs
+
+    def _encode(self, jobs: list[Job]) -> None:
+        m = self.metrics
+        fresh = []
+        for job in jobs:
+            if time.time_ns() - job.capture_ns > self.cfg.max_frame_age_s * 1e9:
+                # It aged waiting for the encoder; the encoder never saw it: the stream holds.
+                m.drop(f"stale.{job.camera}")
+            else:
+                fresh.append(job)
+        if not fresh:
             return
         with self._lock:
-            refresh = cam in self._refresh
-            self._refresh.discard(cam)
+            refresh = {j.camera for j in fresh} & self._refresh
+            self._refresh -= refresh
             unheard = not self._servers
-        if refresh:
-            enc.request_refresh()  # only this thread touches the encoders
+        for cam in refresh:
+            self._encoders[cam].request_refresh()  # only this thread touches the encoders
         # Received arrays are read-only views of the message; torch wants writable ones.
-        image, state = np.array(job.image), np.array(job.obs.state)
+        images = {j.camera: np.array(j.image) for j in fresh}
+        state = np.array(fresh[0].obs.state)
         t0 = time.perf_counter()
-        try:
-            frame = enc.encode(image, state)
-        except Exception as e:  # noqa: BLE001  the message boundary: logged, counted, dropped
-            n = m.count(f"encode_errors.{cam}")
-            if not isinstance(e, CodecError):  # a library's own error: counted by its type too
-                unexpected(m, "encode", f"robot {self.cfg.robot} camera {cam} obs "
-                           f"{job.obs.seq}", e)
-            elif n <= 10 or n % 1000 == 0:
-                log.warning("camera %s: frame of obs %d not encoded (%d so far): %s", cam,
-                            job.obs.seq, n, e)
-            with self._lock:
-                self._refresh.add(cam)  # the encoder may hold half an update: start afresh
-            return
-        t1 = time.perf_counter()
-        timings = {"encode_ms": (t1 - t0) * 1e3}
+        frames = encode_cameras(self._encoders, images, state)
+        encode_ms = (time.perf_counter() - t0) * 1e3 / len(fresh)  # each camera's share
+        for job in fresh:
+            got = frames[job.camera]
+            if isinstance(got, Exception):
+                self._encode_error(job, got)
+            else:
+                self._publish(job, got, encode_ms, t0, unheard, job.camera in refresh)
+
+    def _encode_error(self, job: Job, e: Exception) -> None:
+        """The message boundary: an encoder error drops that frame, logged and counted."""
+        cam = job.camera
+        n = self.metrics.count(f"encode_errors.{cam}")
+        if not isinstance(e, CodecError):  # a library's own error: counted by its type too
+            unexpected(self.metrics, "encode", f"robot {self.cfg.robot} camera {cam} obs "
+                       f"{job.obs.seq}", e)
+        elif n <= 10 or n % 1000 == 0:
+            log.warning("camera %s: frame of obs %d not encoded (%d so far): %s", cam,
+                        job.obs.seq, n, e)
+        with self._lock:
+            self._refresh.add(cam)  # the encoder may hold half an update: start afresh
+
+    def _publish(self, job: Job, frame: wire.Frame, encode_ms: float, t0: float,
+                 unheard: bool, refresh: bool) -> None:
+        cam, m = job.camera, self.metrics
+        timings = {"encode_ms": encode_ms}
         if job.capture_ns:
             timings["capture_to_edge_ms"] = (job.received_ns - job.capture_ns) / 1e6
             timings["capture_to_send_ms"] = (time.time_ns() - job.capture_ns) / 1e6

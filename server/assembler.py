@@ -129,6 +129,20 @@ class Assembler:
                 return cam, arrival, rec.obs
         return None
 
+    def next_observation(self, now: float | None = None) -> list[tuple[str, Arrival, wire.Obs]]:
+        """``next_decodable``'s frame and the head frames of the other cameras for the same
+        observation, taken off their queues: one observation's frames, decoded as a batch."""
+        first = self.next_decodable(now)
+        if first is None:
+            return []
+        out = [first]
+        seq = first[1].frame.obs_seq
+        for cam, queue in self._queues.items():
+            if cam != first[0] and queue and queue[0].frame.obs_seq == seq:
+                arrival = queue.popleft()
+                out.append((cam, arrival, first[2]))
+        return out
+
     def blocked(self) -> bool:
         """Whether some camera's head frame waits for an observation while a later one could
         decode (the caller then polls ``next_decodable(now)`` more often)."""

@@ -67,7 +67,7 @@ from codec.api import (
     StreamDecoder,
     StreamGap,
 )
-from codec.streams import open_decoders
+from codec.streams import decode_cameras, open_decoders
 from server.assembler import LOST_OBS_AFTER_S, Arrival, Assembler, Complete
 from server.policy.base import Policy, PolicyError
 from server.recording import ServerRecorder
@@ -212,8 +212,8 @@ class ServerDaemon:
                 self._assembler.add_obs(item[1], item[2])
             elif item is not None:
                 self._assembler.add_frame(item[1], item[2])
-            while (ready := self._assembler.next_decodable(time.perf_counter())) is not None:
-                self._decode(*ready)
+            while ready := self._assembler.next_observation(time.perf_counter()):
+                self._decode(ready)
             if time.perf_counter() >= next_expire:
                 self._expire()
                 next_expire = time.perf_counter() + EXPIRE_EVERY_S
@@ -221,39 +221,54 @@ class ServerDaemon:
                 self._tell_dropped(seq, reason)
             self._assembler.gave_up.clear()
 
-    def _decode(self, cam: str, arrival: Arrival, obs: wire.Obs) -> None:
+    def _decode(self, ready: list[tuple[str, Arrival, wire.Obs]]) -> None:
+        """One observation's frames: checked one by one, decoded as one batch
+        (``codec.streams.decode_cameras``), each camera's outcome handled on its own."""
+        ready = [r for r in ready if self._decodable(*r)]
+        if not ready:
+            return
+        obs = ready[0][2]
+        t0 = time.perf_counter()
+        # A writable copy: the received state is a read-only view and torch warns on it.
+        images = decode_cameras(self._decoders, {cam: a.frame for cam, a, _ in ready},
+                                np.array(obs.state))
+        decode_ms = (time.perf_counter() - t0) * 1e3 / len(ready)  # each camera's share
+        for cam, arrival, _ in ready:
+            self._decoded(cam, arrival, obs, images[cam], decode_ms)
+
+    def _decodable(self, cam: str, arrival: Arrival, obs: wire.Obs) -> bool:
         frame = arrival.frame
         if (frame.height, frame.width) != (obs.height, obs.width):
             reject(self.metrics, "frame", "size", keys.frame(self.cfg.robot, cam),
                    f"frame {frame.seq} is {frame.height}x{frame.width}, its obs {obs.seq} "
                    f"says {obs.height}x{obs.width}")
             self._assembler.failed(frame.obs_seq)
-            return
+            return False
         if cam in self._broken and not frame.refresh:
             self.metrics.drop(f"awaiting_refresh.{cam}")
             self._assembler.failed(frame.obs_seq, "awaiting_refresh")
             self._ask_refresh(cam, self._broken[cam], frame.seq)
-            return
+            return False
         if time.perf_counter() - arrival.received > self.cfg.max_obs_age_s:
             self._stale(cam, frame)
+            return False
+        return True
+
+    def _decoded(self, cam: str, arrival: Arrival, obs: wire.Obs,
+                 image: np.ndarray | Exception, decode_ms: float) -> None:
+        frame = arrival.frame
+        if isinstance(image, ModelMismatch):
+            self._refuse(cam, frame, image)
             return
-        t0 = time.perf_counter()
-        try:
-            # A writable copy: the received state is a read-only view and torch warns on it.
-            image = self._decoders[cam].decode(frame, np.array(obs.state))
-        except ModelMismatch as e:
-            self._refuse(cam, frame, e)
+        if isinstance(image, CodecError):
+            self._stream_error(cam, frame, image)
             return
-        except CodecError as e:
-            self._stream_error(cam, frame, e)
-            return
-        except Exception as e:  # noqa: BLE001  the message boundary: logged, counted, dropped
+        if isinstance(image, Exception):  # the message boundary: logged, counted, dropped
             unexpected(self.metrics, "decode", f"robot {self.cfg.robot} camera {cam} frame "
-                       f"{frame.seq} (obs {frame.obs_seq})", e)
+                       f"{frame.seq} (obs {frame.obs_seq})", image)
             self._decoders[cam].reset()  # its state is unknown now: start afresh at a refresh
-            self._stream_error(cam, frame, e)
+            self._stream_error(cam, frame, image)
             return
-        decode_ms = (time.perf_counter() - t0) * 1e3
         if self._broken.pop(cam, None) is not None:
             self.metrics.count(f"resumed.{cam}")
             log.info("camera %s resumed at refresh frame %d", cam, frame.seq)

@@ -108,11 +108,26 @@ class CodecStreams:
         return decoded, self.bits[-1]
 
     def roundtrip(self, observation: Observation) -> Observation:
-        images = {cam: self.code(cam, image, observation.state)[0]
-                  for cam, image in observation.images.items()}
-        return Observation(images=images, state=observation.state,
-                           instruction=observation.instruction, seq=observation.seq,
-                           task=observation.task)
+        """Every camera of one observation through its stream, batched as the edge and the
+        server batch them (``codec.streams.encode_cameras``); a codec error raises."""
+        from codec.streams import decode_cameras, encode_cameras
+
+        state = observation.state
+        frames = _raise_first(encode_cameras(self.encoders, observation.images, state))
+        images = _raise_first(decode_cameras(self.decoders, frames, state))
+        for cam, frame in frames.items():
+            h, w = observation.images[cam].shape[:2]
+            self.bits.append(8.0 * frame.latent_bytes / (h * w))
+            self.payload_bytes.append(len(frame.payload))
+        return Observation(images=images, state=state, instruction=observation.instruction,
+                           seq=observation.seq, task=observation.task)
+
+
+def _raise_first(outcomes: dict[str, Any]) -> dict[str, Any]:
+    for got in outcomes.values():
+        if isinstance(got, Exception):
+            raise got
+    return outcomes
 
 
 @dataclass

@@ -197,3 +197,16 @@ def test_frames_overdue_follow_the_servers_own_pace():
     for cam in CAMS:
         a.decoded(cam, 3, image(3), {}, now=2.2)  # a slower edge: 200 ms per observation
     assert abs(a.overdue_s() - 0.6) < 1e-9  # three times the slowest recent completion
+
+
+def test_one_observations_frames_come_out_together_and_later_ones_wait_their_turn():
+    a = Assembler(CAMS, max_age_s=1.0)
+    a.add_obs(obs(1), now=0.0)
+    a.add_obs(obs(2), now=0.0)
+    a.add_frame(CAMS[0], arrival(CAMS[0], 0, 1))
+    a.add_frame(CAMS[0], arrival(CAMS[0], 1, 2))  # camera 0 is one observation ahead
+    a.add_frame(CAMS[1], arrival(CAMS[1], 0, 1))
+    got = [(cam, arr.frame.obs_seq) for cam, arr, _ in a.next_observation()]
+    assert got == [(CAMS[0], 1), (CAMS[1], 1)]
+    assert [(cam, arr.frame.obs_seq) for cam, arr, _ in a.next_observation()] == [(CAMS[0], 2)]
+    assert a.next_observation() == []
