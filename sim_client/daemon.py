@@ -10,7 +10,8 @@ executed since the observation (stalled steps do not count).
 
 * **realtime**: the wall clock runs at ``control_freq``, one action per tick.
   A new observation is asked for when the queue falls to the threshold and
-  none is in flight (or the one in flight is older than ``obs_timeout_s``).
+  none is in flight (or the one in flight is older than ``obs_timeout_s``); with
+  ``max_in_flight`` N > 1, also while fewer than N are, every round trip / N steps.
   An empty queue is a stall: the arm holds its pose and the gripper keeps its
   last command (a zero gripper action would half-open it and drop the cube).
 * **lockstep** (reproducible evaluation, what `sparc eval` does without a
@@ -31,10 +32,12 @@ answered observation and the telemetry go to a JSON file.
 from __future__ import annotations
 
 import logging
+import math
 import pathlib
 import signal
 import threading
 import time
+from collections.abc import Container
 from dataclasses import dataclass
 
 import numpy as np
@@ -130,14 +133,14 @@ class SimClient:
     def _realtime(self, ep: EpisodeResult) -> None:
         period = 1.0 / self.cfg.control_freq
         queue: ActionQueue | None = self._new_queue()
-        in_flight: _Pending | None = None
+        in_flight: dict[int, _Pending] = {}  # obs seq -> awaiting its answer, oldest first
         next_tick = time.perf_counter()
         self.extra.clear()
         while not self.stop.is_set():
             for answer in self.extra.release(self.link.answers()):
                 if isinstance(answer.msg, wire.ObsDropped):
                     if self._dropped(answer.msg, in_flight, ep):
-                        in_flight = None  # re-observe now, not after obs_timeout_s
+                        del in_flight[answer.msg.obs_seq]  # re-observe now, not after a timeout
                     continue
                 got = self._accept(answer, ep)
                 if got is None:
@@ -150,17 +153,14 @@ class SimClient:
                 queue.add_answer(msg.actions, _executed(ep) - pending.executed)
                 ep.dropped_actions += queue.dropped - before
                 self.metrics.drop("actions", queue.dropped - before)
-                if in_flight is not None and msg.obs_seq >= in_flight.sent.seq:
-                    in_flight = None
+                for seq in [s for s in in_flight if s <= msg.obs_seq]:  # answered, or passed
+                    del in_flight[seq]
             ask_at = self.delay.steps + self.cfg.delay_margin_steps
             if queue is None or queue.needs_observation(ask_at):
-                if in_flight is not None and (time.perf_counter() - in_flight.sent.published
-                                              > self.cfg.obs_timeout_s):
-                    ep.timeouts += 1
-                    self.metrics.count("obs_timeouts")
-                    in_flight = None
-                if in_flight is None:
-                    in_flight = self._observe(ep, self._committed(queue))
+                self._expire_in_flight(in_flight, ep)
+                if self._may_observe(in_flight, ep):
+                    pending = self._observe(ep, self._committed(queue))
+                    in_flight[pending.sent.seq] = pending
             action = queue.pop() if queue is not None else None
             if self._execute(action, ep, len(queue) if queue is not None else 0):
                 return
@@ -173,6 +173,25 @@ class SimClient:
                 ep.overruns += 1
                 self.metrics.count("overruns")
                 next_tick = time.perf_counter()
+
+    def _expire_in_flight(self, in_flight: dict[int, _Pending], ep: EpisodeResult) -> None:
+        now = time.perf_counter()
+        for seq in [s for s, p in in_flight.items()
+                    if now - p.sent.published > self.cfg.obs_timeout_s]:
+            ep.timeouts += 1
+            self.metrics.count("obs_timeouts")
+            del in_flight[seq]
+
+    def _may_observe(self, in_flight: dict[int, _Pending], ep: EpisodeResult) -> bool:
+        """With none in flight, yes; with fewer than ``max_in_flight``, once the newest has
+        waited a round trip / max_in_flight control steps, so answers arrive evenly."""
+        if not in_flight:
+            return True
+        if len(in_flight) >= self.cfg.max_in_flight:
+            return False
+        newest = next(reversed(in_flight.values()))
+        spacing = max(1, math.ceil(self.delay.steps / self.cfg.max_in_flight))
+        return ep.steps - newest.step >= spacing
 
     def _lockstep(self, ep: EpisodeResult) -> None:
         while not self.stop.is_set():
@@ -206,7 +225,7 @@ class SimClient:
             if answer is None:
                 continue
             if isinstance(answer.msg, wire.ObsDropped):
-                if self._dropped(answer.msg, pending, ep):
+                if self._dropped(answer.msg, {pending.sent.seq}, ep):
                     return answer.msg
                 continue
             got = self._accept(answer, ep)
@@ -281,10 +300,11 @@ class SimClient:
             self.recorder.answer(msg.obs_seq, self.total_steps, roundtrip, e2e, msg.actions)
         return pending, msg
 
-    def _dropped(self, msg: wire.ObsDropped, in_flight: _Pending | None,
+    def _dropped(self, msg: wire.ObsDropped, in_flight: Container[int],
                  ep: EpisodeResult) -> bool:
-        """A server's drop notice: True (counted) if it names the observation in flight."""
-        if in_flight is None or msg.obs_seq != in_flight.sent.seq:
+        """A server's drop notice: True (counted) if it names an observation in flight
+        (``in_flight``: their seqs)."""
+        if msg.obs_seq not in in_flight:
             self.metrics.count("obs_dropped_ignored")
             return False
         self._pending.pop(msg.obs_seq, None)

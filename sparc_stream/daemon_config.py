@@ -260,6 +260,10 @@ class SimConfig:
                           choices=("auto", "off"))
     delay_margin_steps: int = _opt(1, "real time: control steps added to the measured round "
                                    "trip, for the committed prefix and for when to ask")
+    max_in_flight: int = _opt(1, "real time: observations awaiting their answer at once; "
+                              "above 1 the robot asks again every round trip / N control "
+                              "steps, so a link slower than a chunk's worth of actions does "
+                              "not run the queue dry")
     extra_latency_ms: float = _opt(0.0, "real time: hold every received chunk back this long "
                                    "(emulates a slow uplink on one machine)")
     extra_jitter_ms: float = _opt(0.0, "real time: plus a uniform random delay up to this")
@@ -293,6 +297,8 @@ class SimConfig:
                               "be >= 0")
         if self.horizon < 0:
             raise ConfigError(f"horizon={self.horizon} must be 0 (the task's) or positive")
+        if self.max_in_flight < 1:
+            raise ConfigError(f"max_in_flight={self.max_in_flight} must be at least 1")
         if not 0.0 <= self.chunk_size_threshold <= 1.0:
             raise ConfigError(f"chunk_size_threshold={self.chunk_size_threshold} is not in 0..1")
         _choice("aggregation", self.aggregation, AGGREGATIONS)

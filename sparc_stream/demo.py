@@ -106,6 +106,9 @@ def add_realtime_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--committed", choices=("auto", "off"), default="auto",
                    help="realtime: send the policy the actions the robot is committed to "
                         "(auto: when the server's policy conditions on them)")
+    p.add_argument("--max-in-flight", type=int, default=SimConfig().max_in_flight,
+                   help="realtime: observations awaiting their answer at once (above 1 for "
+                        "a link slower than a chunk's worth of actions)")
 
 
 def add_daemon_arguments(p: argparse.ArgumentParser) -> None:
@@ -194,6 +197,7 @@ def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib
                 *(["--aggregation", args.aggregation] if args.aggregation else []),
                 "--extra-latency-ms", str(args.extra_latency_ms),
                 "--extra-jitter-ms", str(args.extra_jitter_ms), "--committed", args.committed,
+                "--max-in-flight", str(args.max_in_flight),
                 "--results-json", str(workdir / "sim.json"),
                 "--startup-timeout-s", str(args.startup_timeout),
                 *(["--rerun", str(workdir / "sim.rrd")] if args.rerun else []),

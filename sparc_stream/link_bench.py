@@ -147,7 +147,9 @@ def cell_key(args, cell: Cell) -> dict[str, Any]:
             "image_size": args.image_size, "threads": args.threads,
             "jitter_ms": args.jitter_ms if cell.run_mode == "realtime" else 0.0,
             "queue_ms": args.queue_ms, "down_mbit": args.down_mbit,
-            "shaper": args.shaper if cell.bandwidth_mbit is not None else "relay"}
+            "shaper": args.shaper if cell.bandwidth_mbit is not None else "relay",
+            # only when not the default: cells measured before the option stay valid
+            **({"max_in_flight": args.max_in_flight} if args.max_in_flight != 1 else {})}
 
 
 def seeds(args) -> list[int]:
@@ -221,7 +223,8 @@ def daemon_namespace(args, run_mode: str, codec: str, weights: str) -> argparse.
     return argparse.Namespace(
         task=args.task, episodes=args.episodes, seed=args.seed, run_mode=run_mode,
         control_freq=args.control_freq, aggregation=args.aggregation, extra_latency_ms=0.0,
-        extra_jitter_ms=0.0, committed=args.committed, codec=codec, codec_weights=weights,
+        extra_jitter_ms=0.0, committed=args.committed, max_in_flight=args.max_in_flight,
+        codec=codec, codec_weights=weights,
         policy_path=args.policy_path, image_size=args.image_size, threads=args.threads,
         rerun=None, startup_timeout=args.startup_timeout, timeout=timeout,
         stop_timeout=args.stop_timeout)

@@ -273,3 +273,28 @@ def test_sim_help_lists_every_option():
     names += [f.name for f in dataclasses.fields(ZenohConfig)]
     for name in names:
         assert "--" + name.replace("_", "-") in out.stdout, name
+
+
+@pytest.mark.sim
+def test_realtime_keeps_several_observations_in_flight_on_a_slow_link(env, tmp_path):
+    """400 ms of extra latency at 20 Hz is 8+ steps of a 12-action chunk: with one
+    observation in flight the queue runs dry every round trip; with three, answers arrive
+    every round trip / 3 steps and the robot stalls much less."""
+    runs = {}
+    for n in (1, 3):
+        rc, report, _, _ = run_sim(env, tmp_path, chunk=12, horizon=60,
+                                           control_freq=20.0, extra_latency_ms=400.0,
+                                           obs_timeout_s=5.0, max_in_flight=n)
+        assert rc == 0
+        (ep,) = report["episodes"]
+        runs[n] = ep, report["observations"]
+    (one, one_obs), (three, three_obs) = runs[1], runs[3]
+    assert three["chunks"] >= 2 * one["chunks"]
+    assert three["stalls"] - three["stalls_before_first_chunk"] < (
+        one["stalls"] - one["stalls_before_first_chunk"]) / 2
+
+    def overlapping(records) -> int:  # observations sent before the previous one's answer
+        return sum(b["step"] < a["step"] + a["late_steps"]
+                   for a, b in zip(records, records[1:], strict=False))
+
+    assert overlapping(one_obs) == 0 and overlapping(three_obs) >= 2
