@@ -483,8 +483,9 @@ class Report:
                 notes.append(self.not_measured(e))
                 continue
             sources.append(self.load(rel))
-        head = ["file", "task", "mode", "control Hz", "aggregation", "codec model", "success",
-                "Wilson 95 %", "mean bpp", "end-to-end p50 ms", "stalls"]
+        head = ["file", "task", "mode", "control Hz", "aggregation", "extra ms", "committed",
+                "in flight", "policy", "codec model", "success", "Wilson 95 %", "mean bpp",
+                "end-to-end p50 ms", "stalls"]
         if not rows:
             return notes
         return [Table(head, rows), *notes, self.commands(sources)]
@@ -494,7 +495,10 @@ class Report:
         lo, hi = src.interval(("summary",), ".3f")
         return [(src.name(),), (src.fig("sim", "task"),), (src.fig("sim", "run_mode"),),
                 (src.opt("sim", "control_freq", fmt="g"),), (src.opt("sim", "aggregation"),),
-                (src.opt("codec", "model"),),
+                # – in files from before the demo recorded them (the file name says)
+                (src.opt("sim", "extra_latency_ms", fmt="g"),), (src.opt("sim", "committed"),),
+                (src.opt("sim", "max_in_flight"),),
+                (src.opt("policy"),), (src.opt("codec", "model"),),
                 (src.fig("summary", "successes"), "/", src.fig("summary", "episodes")),
                 (lo, "–", hi), (src.opt("summary", "bpp", "mean", fmt=".4f"),),
                 (src.opt("summary", "latency_ms", "end-to-end", "p50", fmt=".0f"),),

@@ -349,6 +349,7 @@ def _report(args, workdir: pathlib.Path, observer, wall: float) -> dict[str, Any
              f", {len(cameras)} cameras {args.image_size}x{args.image_size}, {wall:.0f} s")
     return {"title": title, "summary": summary, "codec": {**info, "name": args.codec,
             "options": args.codec_option}, "wall_s": round(wall, 1), "workdir": str(workdir),
+            "policy": args.policy_path or "server/zoo/default_policy.safetensors",
             "telemetry": observer.telemetry(), "argv": sys.argv,
             "sim": {k: v for k, v in sim.items() if k != "observations"}}
 
