@@ -411,7 +411,7 @@ class ServerDaemon:
             msg = wire.Actions(robot=self.cfg.robot, obs_seq=obs.seq,
                                actions=np.asarray(chunk.actions, dtype=np.float32),
                                timings=timings, server_id=self.server_id,
-                               max_committed=int(getattr(self.policy, "max_delay", 0)))
+                               max_committed=int(getattr(self.policy, "max_committed", 0)))
         except (PolicyError, wire.WireError) as e:  # bad input to, or NaN out of, the policy
             n = m.count(f"policy_errors.{type(e).__name__}")
             if n <= 10 or n % 1000 == 0:

@@ -106,6 +106,9 @@ def add_realtime_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--committed", choices=("auto", "off"), default="auto",
                    help="realtime: send the policy the actions the robot is committed to "
                         "(auto: when the server's policy conditions on them)")
+    p.add_argument("--guidance", choices=("none", "rtc"), default="none",
+                   help="realtime: rtc steers a policy trained without delays towards the "
+                        "committed actions the robot sends (inference-time RTC)")
     p.add_argument("--max-in-flight", type=int, default=SimConfig().max_in_flight,
                    help="realtime: observations awaiting their answer at once (above 1 for "
                         "a link slower than a chunk's worth of actions)")
@@ -186,6 +189,8 @@ def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib
     return {
         "server": [*base, "server", *common, *codec, *_kv(server_opts),
                    *(["--policy-path", args.policy_path] if args.policy_path else []),
+                   *(["--policy-options", f"guidance={args.guidance}"]
+                     if args.guidance != "none" else []),
                    "--threads", str(args.threads),
                    *(["--rerun", str(workdir / "server.rrd")] if args.rerun else []),
                    *_zenoh(eps["server"], links["server"], zconf)],
@@ -350,6 +355,7 @@ def _report(args, workdir: pathlib.Path, observer, wall: float) -> dict[str, Any
     return {"title": title, "summary": summary, "codec": {**info, "name": args.codec,
             "options": args.codec_option}, "wall_s": round(wall, 1), "workdir": str(workdir),
             "policy": args.policy_path or "server/zoo/default_policy.safetensors",
+            "guidance": args.guidance,
             "telemetry": observer.telemetry(), "argv": sys.argv,
             "sim": {k: v for k, v in sim.items() if k != "observations"}}
 

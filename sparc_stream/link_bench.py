@@ -149,7 +149,8 @@ def cell_key(args, cell: Cell) -> dict[str, Any]:
             "queue_ms": args.queue_ms, "down_mbit": args.down_mbit,
             "shaper": args.shaper if cell.bandwidth_mbit is not None else "relay",
             # only when not the default: cells measured before the option stay valid
-            **({"max_in_flight": args.max_in_flight} if args.max_in_flight != 1 else {})}
+            **({"max_in_flight": args.max_in_flight} if args.max_in_flight != 1 else {}),
+            **({"guidance": args.guidance} if args.guidance != "none" else {})}
 
 
 def seeds(args) -> list[int]:
@@ -224,6 +225,7 @@ def daemon_namespace(args, run_mode: str, codec: str, weights: str) -> argparse.
         task=args.task, episodes=args.episodes, seed=args.seed, run_mode=run_mode,
         control_freq=args.control_freq, aggregation=args.aggregation, extra_latency_ms=0.0,
         extra_jitter_ms=0.0, committed=args.committed, max_in_flight=args.max_in_flight,
+        guidance=args.guidance,
         codec=codec, codec_weights=weights,
         policy_path=args.policy_path, image_size=args.image_size, threads=args.threads,
         rerun=None, startup_timeout=args.startup_timeout, timeout=timeout,

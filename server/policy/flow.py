@@ -204,6 +204,12 @@ class FlowPolicy(nn.Module, Policy):
         return int(self.config.max_delay)
 
     @property
+    def max_committed(self) -> int:
+        """Longest committed prefix a robot should send: ``max_delay``, or with RTC
+        guidance a chunk less one action (guidance steers towards any prefix)."""
+        return self.config.chunk_size - 1 if self.config.guidance == "rtc" else self.max_delay
+
+    @property
     def device(self) -> torch.device:
         return self.action_out.weight.device
 
@@ -388,14 +394,18 @@ class FlowPolicy(nn.Module, Policy):
 
     def check_committed(self, committed: np.ndarray | None) -> np.ndarray | None:
         """The observation's committed prefix as (d, action_dim) float32, refused when this
-        policy cannot condition on it (trained without delays, or d > max_delay)."""
+        policy cannot condition on it (trained without delays, or d > max_delay; with RTC
+        guidance, d > max_committed)."""
         if committed is None:
             return None
         arr = np.asarray(committed, dtype=np.float32)
         if arr.ndim != 2 or arr.shape[1] != self.config.action_dim:
             raise PolicyInputError(f"committed actions must be (d, {self.config.action_dim}), "
                                    f"got {arr.shape}")
-        if len(arr) > self.max_delay:
+        if self.config.guidance == "rtc" and len(arr) > self.max_committed:
+            raise PolicyInputError(f"{len(arr)} committed actions, over the "
+                                   f"{self.max_committed} RTC guidance can steer towards")
+        if self.config.guidance != "rtc" and len(arr) > self.max_delay:
             raise PolicyInputError(
                 f"{len(arr)} committed actions but this policy conditions on at most "
                 f"{self.max_delay} (its manifest's max_delay); retrain it with "
@@ -416,13 +426,16 @@ class FlowPolicy(nn.Module, Policy):
         was_training = self.training
         self.eval()
         try:
-            if self.config.guidance == "rtc" and observation.previous is not None:
-                d = 0 if observation.committed is None else len(observation.committed)
-                target = torch.from_numpy(np.asarray(observation.previous, np.float32))
+            committed = self.check_committed(observation.committed)
+            # RTC follows the previous chunk where the robot sent it (`sparc eval --delay`),
+            # else the committed prefix alone (the real-time robot sends only that).
+            previous = observation.previous if observation.previous is not None else committed
+            if self.config.guidance == "rtc" and previous is not None:
+                d = 0 if committed is None else len(committed)
+                target = torch.from_numpy(np.asarray(previous, np.float32))
                 actions = self.sample_guided(images, state, ids, target.to(self.device)[None],
                                              d, generator)[0]
             else:
-                committed = self.check_committed(observation.committed)
                 if committed is not None:
                     committed = torch.from_numpy(committed).to(self.device)[None]
                 actions = self.sample(images, state, ids, generator, committed)[0]

@@ -138,3 +138,23 @@ def test_rtc_guidance_steers_an_untrained_policy_towards_the_previous_chunk(poli
     np.testing.assert_allclose(policy.infer(obs).actions, free, atol=1e-6)
     with pytest.raises(ValueError, match="guidance"):
         dataclasses.replace(guided, guidance="bogus").validate()
+
+
+def test_rtc_guidance_follows_the_committed_prefix_alone_as_the_real_time_robot_sends_it(
+        policy):
+    """The robot sends only what it is committed to: an RTC-guided policy (trained without
+    delays) steers towards that, advertises a chunk less one as what it takes, and refuses
+    more; unguided, the same policy takes none."""
+    obs = observation()
+    committed = np.full((5, ACTION_DIM), 0.5, np.float32)
+    assert policy.max_committed == 0
+    with pytest.raises(PolicyInputError, match="conditions on at most 0"):
+        policy.infer(dataclasses.replace(obs, committed=committed))
+    free = policy.infer(obs).actions
+    policy.config = dataclasses.replace(policy.config, guidance="rtc")
+    assert policy.max_committed == policy.chunk_size - 1
+    chunk = policy.infer(dataclasses.replace(obs, committed=committed)).actions
+    assert np.abs(chunk[:5] - 0.5).mean() < 0.5 * np.abs(free[:5] - 0.5).mean()
+    too_many = np.full((policy.chunk_size, ACTION_DIM), 0.5, np.float32)
+    with pytest.raises(PolicyInputError, match="RTC guidance can steer towards"):
+        policy.infer(dataclasses.replace(obs, committed=too_many))
