@@ -466,15 +466,18 @@ class Report:
     def realtime(self) -> list[str | Table]:
         blocks: list[str | Table] = ["### `sparc demo` (three daemons on Zenoh)"]
         blocks += self.guarded(self.demo_table)
+        blocks += ["### Where the time goes: stages of one observation, per camera or "
+                   "batched (`sparc demo`, p50 ms)"]
+        blocks += self.guarded(self.stage_table)
         blocks += ["### Replayed delays (`sparc eval --delay`, as `sparc eval-table` lays "
                    "them out; success k/n [Wilson 95 %, in %])"]
         blocks += self.guarded(self.rtc_table)
         return blocks
 
     def demo_table(self) -> list[str | Table]:
-        rels = self.glob("demo_*.json") + self.glob("realtime/*.json")
+        rels = self.glob("demo_*.json") + self.glob("realtime*/*.json")
         if not rels:
-            raise NotMeasured(f"{self.shown}/demo_*.json, {self.shown}/realtime/*.json: none")
+            raise NotMeasured(f"{self.shown}/demo_*.json, {self.shown}/realtime*/*.json: none")
         rows, sources, notes = [], [], []
         for rel in rels:
             try:
@@ -489,6 +492,21 @@ class Report:
         if not rows:
             return notes
         return [Table(head, rows), *notes, self.commands(sources)]
+
+    def stage_table(self) -> list[str | Table]:
+        """The demo's stage table (p50 per observation, all cameras) of the runs in
+        ``batching/``: the same command before and after batching the cameras."""
+        rels = self.glob("batching/*.json")
+        if not rels:
+            raise NotMeasured(f"{self.shown}/batching/*.json: none")
+        sources = [self.load(rel) for rel in rels]
+        stages = list(dict.fromkeys(k for s in sources
+                                    for k in s.items("summary", "latency_ms")))
+        rows = [[(src.name(),), (src.opt("sim", "run_mode"),),
+                 (src.fig("summary", "episodes"),),
+                 *((src.opt("summary", "latency_ms", k, "p50", fmt=".1f"),) for k in stages)]
+                for src in sources]
+        return [Table(["file", "mode", "episodes", *stages], rows), self.commands(sources)]
 
     @staticmethod
     def demo_row(src: Source) -> list[Cell]:
