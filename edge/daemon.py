@@ -9,8 +9,9 @@ The contract between robot, edge and server (the sim client codes against it too
   both subscribe to obs (both ends need the state: SPARC's mask selector is
   conditioned on it).
 * The edge encodes each camera frame of obs ``seq`` with that obs's state, one
-  stream encoder per camera (the frames of one observation queued together go
-  through a learned codec's transforms as one batch: ``codec.streams.encode_cameras``),
+  stream encoder per camera (with ``--batch-cameras`` the frames of one observation
+  queued together go through a learned codec's transforms as one batch:
+  ``codec.streams.encode_cameras``),
   and publishes a ``Frame`` on ``sparc/<robot>/frame/<camera>`` with
   ``obs_seq = seq``, ``capture_ns`` of the raw frame, and in ``timings`` (ms) the
   three the server reads: ``encode_ms`` (the camera's share of the encode call),
@@ -255,12 +256,14 @@ class EdgeDaemon:
                 next_expire = time.perf_counter() + EXPIRE_EVERY_S
 
     def _take_observation(self) -> list[Job]:
-        """The oldest queued job and those queued with it for the same observation, one
-        per camera: they go through the encoder's transforms as one batch. Call locked."""
+        """The oldest queued job, and with ``--batch-cameras`` those queued with it for the
+        same observation, one per camera: they go through the encoder's transforms as one
+        batch. Call locked."""
         if not self._jobs:
             return []
         jobs = [self._jobs.popleft()]
-        while (self._jobs and self._jobs[0].obs.seq == jobs[0].obs.seq
+        while (self.cfg.batch_cameras and self._jobs
+               and self._jobs[0].obs.seq == jobs[0].obs.seq
                and self._jobs[0].camera not in {j.camera for j in jobs}):
             jobs.append(self._jobs.popleft())
         return jobs

@@ -212,7 +212,7 @@ class ServerDaemon:
                 self._assembler.add_obs(item[1], item[2])
             elif item is not None:
                 self._assembler.add_frame(item[1], item[2])
-            while ready := self._assembler.next_observation(time.perf_counter()):
+            while ready := self._next_ready(time.perf_counter()):
                 self._decode(ready)
             if time.perf_counter() >= next_expire:
                 self._expire()
@@ -221,9 +221,18 @@ class ServerDaemon:
                 self._tell_dropped(seq, reason)
             self._assembler.gave_up.clear()
 
+    def _next_ready(self, now: float) -> list[tuple[str, Arrival, wire.Obs]]:
+        """The next frame to decode, or with ``--batch-cameras`` every frame of its
+        observation that is here."""
+        if self.cfg.batch_cameras:
+            return self._assembler.next_observation(now)
+        one = self._assembler.next_decodable(now)
+        return [one] if one is not None else []
+
     def _decode(self, ready: list[tuple[str, Arrival, wire.Obs]]) -> None:
-        """One observation's frames: checked one by one, decoded as one batch
-        (``codec.streams.decode_cameras``), each camera's outcome handled on its own."""
+        """Frames of one observation: checked one by one, decoded together (as one batch
+        of a learned codec's synthesis: ``codec.streams.decode_cameras``), each camera's
+        outcome handled on its own."""
         ready = [r for r in ready if self._decodable(*r)]
         if not ready:
             return

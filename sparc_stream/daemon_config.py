@@ -44,6 +44,16 @@ def _cameras() -> Any:
     return _opt(CAMERAS, "camera names, in the order the policy takes them")
 
 
+def _batch_cameras() -> Any:
+    # Measured with `sparc demo` on the 2-core CPU machine (results/batching): batched, the
+    # encode and decode stages cost the same, and end to end it was 29 ms slower (p50 206
+    # against 177 ms), since a batch waits for every camera where one camera at a time lets
+    # the server decode the first while the edge encodes the next.
+    return _opt(False, "run a learned codec's transforms once per observation over all its "
+                "cameras instead of once per camera (bytes unchanged; on a CPU host it only "
+                "delays the first camera)")
+
+
 def _zenoh() -> Any:
     return field(default_factory=ZenohConfig, metadata={"help": "Zenoh session options"})
 
@@ -131,6 +141,7 @@ class EdgeConfig:
     # No device option: a learned codec's hyper-synthesis and mask run on the CPU on both
     # ends, so their entropy parameters match bit for bit (docs/ARCHITECTURE.md, determinism).
     threads: int = _opt(1, "torch CPU threads of a learned codec")
+    batch_cameras: bool = _batch_cameras()
     telemetry_period_s: float = _telemetry()
     zenoh: ZenohConfig = _zenoh()
 
@@ -168,6 +179,7 @@ class ServerConfig:
                        "stay on the CPU, as the edge's encoders do, for bit-exact entropy "
                        "parameters")
     threads: int = _opt(1, "torch CPU threads")
+    batch_cameras: bool = _batch_cameras()
     server_id: str = _opt("", "id sent with every action chunk (empty: <hostname>-<pid>)")
     max_obs_age_s: float = _opt(2.0, "drop an observation whose frames have not all arrived "
                                 "within this many seconds")

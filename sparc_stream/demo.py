@@ -120,6 +120,10 @@ def add_daemon_arguments(p: argparse.ArgumentParser) -> None:
                    help="policy checkpoint (empty: the shipped server/zoo/default_policy)")
     p.add_argument("--image-size", type=int, default=128, help="camera frame side in pixels")
     p.add_argument("--threads", type=int, default=1, help="torch threads of edge and server")
+    p.add_argument("--batch-cameras", action="store_true",
+                   help="edge and server run a learned codec's transforms once per "
+                        "observation over all cameras (on a CPU host it only delays the "
+                        "first camera: results/batching)")
 
 
 def add_supervision_arguments(p: argparse.ArgumentParser) -> None:
@@ -153,6 +157,10 @@ def split_codec_options(codec: str, options: dict[str, str]) -> tuple[dict, dict
         return split_options(codec, options)
     except CodecError as e:  # an unknown codec too: one error line, as for a bad option
         raise ConfigError(str(e)) from e
+
+
+def _batch(args) -> list[str]:
+    return ["--batch-cameras"] if getattr(args, "batch_cameras", False) else []
 
 
 def _kv(options: dict[str, str]) -> list[str]:
@@ -191,11 +199,11 @@ def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib
                    *(["--policy-path", args.policy_path] if args.policy_path else []),
                    *(["--policy-options", f"guidance={args.guidance}"]
                      if args.guidance != "none" else []),
-                   "--threads", str(args.threads),
+                   "--threads", str(args.threads), *_batch(args),
                    *(["--rerun", str(workdir / "server.rrd")] if args.rerun else []),
                    *_zenoh(eps["server"], links["server"], zconf)],
         "edge": [*base, "edge", *common, *codec, *_kv(edge_opts), *size,
-                 "--threads", str(args.threads),
+                 "--threads", str(args.threads), *_batch(args),
                  *_zenoh(eps["edge"], links["edge"], zconf)],
         "sim": [*base, "sim", *common, "--task", args.task, *size, "--seeds", *seeds,
                 "--run-mode", args.run_mode, "--control-freq", str(args.control_freq),

@@ -59,18 +59,22 @@ def local_codec(codec: str, cam: str):
     return make_encoder(codec, **kw), make_decoder(codec, **kw)
 
 
-@pytest.mark.parametrize("codec", ["jpeg", "sparc"])
-def test_frames_decode_as_the_codec_does_and_every_obs_is_answered(codec):
+@pytest.mark.parametrize(("codec", "batch"), [("jpeg", False), ("sparc", False),
+                                              ("sparc", True)])
+def test_frames_decode_as_the_codec_does_and_every_obs_is_answered(codec, batch):
+    """One camera at a time, or with --batch-cameras one observation's cameras through the
+    learned codec's transforms together: the same bytes and images either way."""
     steps = 4 if codec == "sparc" else 6
     ep = Endpoints()
     policy = RecordingPolicy(tiny_policy())
     with session.open_session(local(listen=(ep.robot,))) as zs:
         robot, tap = Robot(zs), Wiretap(zs)
-        edge = Daemon(edge_main, ep.edge_config(codec))
+        edge = Daemon(edge_main, ep.edge_config(codec, batch_cameras=batch))
         # One after the other: codec.zoo.initial_model seeds torch's global RNG, and two
         # threads building the fixed-seed model at once would get different weights.
         assert wait_for(lambda: robot.alive("edge"))
-        server = Daemon(server_main, ep.server_config(codec), policy=policy)
+        server = Daemon(server_main, ep.server_config(codec, batch_cameras=batch),
+                        policy=policy)
         try:
             assert wait_for(lambda: robot.alive("server") and edge_heard_server(robot))
             answers = [robot.step(seq) for seq in range(steps)]
