@@ -12,6 +12,9 @@ executed since the observation (stalled steps do not count).
   A new observation is asked for when the queue falls to the threshold and
   none is in flight (or the one in flight is older than ``obs_timeout_s``); with
   ``max_in_flight`` N > 1, also while fewer than N are, every round trip / N steps.
+  With ``hold_for_answer`` the robot runs lockstep's protocol on the wall clock:
+  it executes the rows lockstep executes, then holds its pose until the answer to
+  an observation taken there arrives.
   An empty queue is a stall: the arm holds its pose and the gripper keeps its
   last command (a zero gripper action would half-open it and drop the cube).
 * **lockstep** (reproducible evaluation, what `sparc eval` does without a
@@ -150,13 +153,17 @@ class SimClient:
                     queue = self._new_queue(len(msg.actions))
                     queue.next_step = ep.steps
                 before = queue.dropped
-                queue.add_answer(msg.actions, _executed(ep) - pending.executed)
+                queue.add_answer(self._rows(msg.actions), _executed(ep) - pending.executed)
                 ep.dropped_actions += queue.dropped - before
                 self.metrics.drop("actions", queue.dropped - before)
                 for seq in [s for s in in_flight if s <= msg.obs_seq]:  # answered, or passed
                     del in_flight[seq]
-            ask_at = self.delay.steps + self.cfg.delay_margin_steps
-            if queue is None or queue.needs_observation(ask_at):
+            if self.cfg.hold_for_answer:
+                ask = queue is None or len(queue) == 0
+            else:
+                ask_at = self.delay.steps + self.cfg.delay_margin_steps
+                ask = queue is None or queue.needs_observation(ask_at)
+            if ask:
                 self._expire_in_flight(in_flight, ep)
                 if self._may_observe(in_flight, ep):
                     pending = self._observe(ep, self._committed(queue))
@@ -173,6 +180,15 @@ class SimClient:
                 ep.overruns += 1
                 self.metrics.count("overruns")
                 next_tick = time.perf_counter()
+
+    def _rows(self, actions: np.ndarray) -> np.ndarray:
+        """The rows of a chunk the real-time robot queues: with ``hold_for_answer`` those
+        lockstep executes, else all."""
+        return self._lockstep_rows(actions) if self.cfg.hold_for_answer else actions
+
+    def _lockstep_rows(self, actions: np.ndarray) -> np.ndarray:
+        """The first chunk * (1 - threshold) rows: what lockstep executes of a chunk."""
+        return actions[:max(1, int(len(actions) * (1.0 - self.cfg.chunk_size_threshold)))]
 
     def _expire_in_flight(self, in_flight: dict[int, _Pending], ep: EpisodeResult) -> None:
         now = time.perf_counter()
@@ -207,8 +223,7 @@ class SimClient:
                 log.warning("no actions for obs %d within %.1f s: publishing again",
                             pending.sent.seq, self.cfg.lockstep_timeout_s)
                 continue
-            n = max(1, int(len(msg.actions) * (1.0 - self.cfg.chunk_size_threshold)))
-            for action in msg.actions[:n]:
+            for action in self._lockstep_rows(msg.actions):
                 if self._execute(action, ep, 0):
                     return
 

@@ -272,6 +272,10 @@ class SimConfig:
                           choices=("auto", "off"))
     delay_margin_steps: int = _opt(1, "real time: control steps added to the measured round "
                                    "trip, for the committed prefix and for when to ask")
+    hold_for_answer: bool = _opt(False, "real time: execute chunk * (1 - threshold) actions "
+                                 "of each chunk, then hold the pose until the answer to an "
+                                 "observation taken there arrives (lockstep's protocol on the "
+                                 "wall clock: a late answer costs time, not precision)")
     max_in_flight: int = _opt(1, "real time: observations awaiting their answer at once; "
                               "above 1 the robot asks again every round trip / N control "
                               "steps, so a link slower than a chunk's worth of actions does "
@@ -311,6 +315,9 @@ class SimConfig:
             raise ConfigError(f"horizon={self.horizon} must be 0 (the task's) or positive")
         if self.max_in_flight < 1:
             raise ConfigError(f"max_in_flight={self.max_in_flight} must be at least 1")
+        if self.hold_for_answer and self.max_in_flight != 1:
+            raise ConfigError("hold_for_answer waits for one answer at a time: leave "
+                              "max_in_flight at 1")
         if not 0.0 <= self.chunk_size_threshold <= 1.0:
             raise ConfigError(f"chunk_size_threshold={self.chunk_size_threshold} is not in 0..1")
         _choice("aggregation", self.aggregation, AGGREGATIONS)

@@ -109,6 +109,9 @@ def add_realtime_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--guidance", choices=("none", "rtc"), default="none",
                    help="realtime: rtc steers a policy trained without delays towards the "
                         "committed actions the robot sends (inference-time RTC)")
+    p.add_argument("--hold-for-answer", action="store_true",
+                   help="realtime: execute the rows lockstep executes, then hold the pose "
+                        "until the next answer (a late answer costs time, not precision)")
     p.add_argument("--max-in-flight", type=int, default=SimConfig().max_in_flight,
                    help="realtime: observations awaiting their answer at once (above 1 for "
                         "a link slower than a chunk's worth of actions)")
@@ -211,6 +214,7 @@ def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib
                 "--extra-latency-ms", str(args.extra_latency_ms),
                 "--extra-jitter-ms", str(args.extra_jitter_ms), "--committed", args.committed,
                 "--max-in-flight", str(args.max_in_flight),
+                *(["--hold-for-answer"] if getattr(args, "hold_for_answer", False) else []),
                 "--results-json", str(workdir / "sim.json"),
                 "--startup-timeout-s", str(args.startup_timeout),
                 *(["--rerun", str(workdir / "sim.rrd")] if args.rerun else []),

@@ -298,3 +298,23 @@ def test_realtime_keeps_several_observations_in_flight_on_a_slow_link(env, tmp_p
                    for a, b in zip(records, records[1:], strict=False))
 
     assert overlapping(one_obs) == 0 and overlapping(three_obs) >= 2
+
+
+@pytest.mark.sim
+def test_holding_for_the_answer_runs_locksteps_rows_on_the_wall_clock(env, tmp_path):
+    """Each chunk gives the rows lockstep executes (8 of 16), from its first row: the
+    robot observed standing still and held its pose until the answer came."""
+    rc, report, executed, _ = run_sim(env, tmp_path, chunk=16, horizon=40, control_freq=20.0,
+                                      extra_latency_ms=100.0, obs_timeout_s=5.0,
+                                      hold_for_answer=True)
+    assert rc == 0
+    (ep,) = report["episodes"]
+    records = report["observations"]
+    assert len(records) >= 2 and all(r["executed_since"] == 0 for r in records)
+    assert all(r["committed"] == 0 for r in records)  # nothing queued when it asks
+    played = [round(float(a[0]) * 100) for a in executed if a[1] == 0.5]
+    assert played[:16] == [*range(8), *range(8)]
+    assert ep["stalls"] >= 2 * len(records)  # 100 ms: 2+ steps held per answer
+    assert report["hold_for_answer"] is True
+    with pytest.raises(ConfigError, match="max_in_flight"):
+        SimConfig(hold_for_answer=True, max_in_flight=2).validate()
