@@ -276,10 +276,15 @@ class SimConfig:
                                  "of each chunk, then hold the pose until the answer to an "
                                  "observation taken there arrives (lockstep's protocol on the "
                                  "wall clock: a late answer costs time, not precision)")
+    # Measured with the shipped policy on Lift at 400 ms extra (results/realtime): 30/30
+    # with one in flight (the robot stands still 45 % of the steps, waiting), 3/30 with
+    # three (it keeps moving on the last rows of chunks 12+ steps old). Only a policy
+    # that handles the delay gains from it.
     max_in_flight: int = _opt(1, "real time: observations awaiting their answer at once; "
                               "above 1 the robot asks again every round trip / N control "
-                              "steps, so a link slower than a chunk's worth of actions does "
-                              "not run the queue dry")
+                              "steps, so a slow link does not run the queue dry (for a "
+                              "policy that handles the delay: a delay-blind one does better "
+                              "waiting)")
     extra_latency_ms: float = _opt(0.0, "real time: hold every received chunk back this long "
                                    "(emulates a slow uplink on one machine)")
     extra_jitter_ms: float = _opt(0.0, "real time: plus a uniform random delay up to this")
