@@ -151,13 +151,18 @@ def test_bad_control_messages_are_rejected_by_the_edge(stack, caplog):
     reasons = [*faults, "camera"]
     assert wait_for(lambda: rejected(robot, "edge", "control", reasons)), robot.counters("edge")
     assert logged(caplog, keys.control(ROBOT), reasons)
-    # A good refresh request is still served: the next frames are refresh frames.
+    # A good refresh request is still served: the next frames are refresh frames. The
+    # request and the next observation travel on different keys, so on a loaded machine
+    # that observation's frames may be encoded before the request lands: keep stepping.
     before = robot.counters("edge")
     send(zs, keys.control(ROBOT), {"good": good("control").to_bytes()})
-    assert answered_after(robot)
-    assert wait_for(lambda: all(
-        robot.counters("edge").get(f"refresh_served.{c}", 0)
-        > before.get(f"refresh_served.{c}", 0) for c in CAMERAS)), robot.counters("edge")
+
+    def served() -> bool:
+        assert answered_after(robot)
+        return all(robot.counters("edge").get(f"refresh_served.{c}", 0)
+                   > before.get(f"refresh_served.{c}", 0) for c in CAMERAS)
+
+    assert wait_for(served), robot.counters("edge")
 
 
 def test_bad_frames_are_rejected_by_the_server(stack, caplog):
