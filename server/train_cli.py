@@ -19,7 +19,7 @@ import torch
 from tqdm import tqdm
 
 from server.policy.base import PolicyInputError
-from server.policy.data import build_chunk_data
+from server.policy.data import build_chunk_data, load_corrections
 from server.policy.trainer import TrainConfig, Trainer
 from sparc_stream.config import add_dataclass_arguments, dataclass_from_args
 from sparc_stream.types import CAMERAS
@@ -43,14 +43,14 @@ def _files(patterns: list[str]) -> list[pathlib.Path]:
 
 
 def load_demos(files: list[pathlib.Path], max_demos: int):
-    """Yield demos file by file, so only one file's full-size frames sit in memory."""
+    """Yield (file, demo) file by file, so only one file's full-size frames sit in memory."""
     from sparc_stream.dataset import iter_demos
 
     for path in files:
         for i, demo in enumerate(iter_demos(path, cameras=CAMERAS)):
             if max_demos and i >= max_demos:
                 break
-            yield demo
+            yield path, demo
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,9 +60,11 @@ def run(args: argparse.Namespace) -> int:
     files = _files(cfg.data)
     sizes: set[int] = set()
     seeds: dict[str, list[int]] = {}
+    keys: list[tuple[str, str]] = []
 
     def demos():
-        for demo in load_demos(files, cfg.max_demos):
+        for path, demo in load_demos(files, cfg.max_demos):
+            keys.append((str(path.resolve()), demo.name))
             sizes.add(int(demo.images[CAMERAS[0]].shape[1]))
             if demo.seed is not None:
                 seeds.setdefault(demo.task, []).append(int(demo.seed))
@@ -71,11 +73,15 @@ def run(args: argparse.Namespace) -> int:
     data = build_chunk_data(demos(), CAMERAS, cfg.input_size)
     if len(sizes) != 1:
         raise PolicyInputError(f"demos mix frame sizes {sorted(sizes)}; train on one size")
+    corrections = _files(cfg.corrections) if cfg.corrections else []
+    if corrections:
+        data.corrections = load_corrections([str(f) for f in corrections], data, keys)
     summary = data.summary()
     log.info("data: %d frames in %d episodes %s", summary["frames"], summary["episodes"],
              summary["per_task"])
     trainer = Trainer(cfg, data, CAMERAS, sizes.pop(),
                       data_info={"files": [str(f) for f in files], "summary": summary,
+                                 "corrections": [str(f) for f in corrections],
                                  "seeds": {t: [min(v), max(v), len(v)] for t, v in
                                            seeds.items()}})
     n_params = sum(p.numel() for p in trainer.policy.parameters())

@@ -113,6 +113,10 @@ class SimEnv:
         self.image_size = image_size
         self.cameras = CAMERAS
         self.render = render
+        # Building the model draws from the global RNGs (Lift's cube size): a fixed build
+        # seed gives every env of a task the same model, so an episode seed replays the
+        # same episode in any process (a recorded demo, a worker of `sparc eval`).
+        _seed_globals(BUILD_SEED)
         self.env = robosuite.make(
             self.spec.env_name,
             robots="Panda",
@@ -136,6 +140,7 @@ class SimEnv:
         self.env.set_xml_processor(fast_render_xml)
         self.env.set_xml_processor(add_side_camera)
         self.env.hard_reset = True
+        _seed_globals(BUILD_SEED)
         self.env.reset()
         self.env.hard_reset = False
         missing = [c for c in CAMERAS if c not in self.env.sim.model.camera_names]
@@ -149,8 +154,7 @@ class SimEnv:
     def reset(self, seed: int) -> None:
         """Start an episode whose object placements and robot noise follow ``seed``."""
         # robosuite samples placements and initial joint noise from the global RNGs.
-        np.random.seed(seed)
-        random.seed(seed)
+        _seed_globals(seed)
         self._obs = self.env.reset()
         self.steps = 0
 
@@ -204,8 +208,77 @@ class SimEnv:
         """The flattened MuJoCo state (time, qpos, qvel), as robomimic stores it."""
         return np.asarray(self.env.sim.get_state().flatten(), np.float64)
 
+    def snapshot(self) -> SimSnapshot:
+        """What the next step depends on: MuJoCo's state and the plain attributes of the
+        env, robot, controllers and gripper (the gripper's command ramps, OSC's goals)."""
+        data = self.env.sim.data
+        return SimSnapshot(
+            [{k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in vars(h).items()
+              if _plain(v)} for h in self._holders()],
+            {k: np.array(getattr(data, k)) for k in _SIM_ARRAYS}, float(data.time),
+            dict(self._obs), self.steps)
+
+    def restore(self, snap: SimSnapshot) -> None:
+        """Continue from ``snap`` (taken in this env or in another of the same task).
+
+        Not bit-exact: the forward pass that refreshes poses and contacts moves MuJoCo's
+        solver warm start, and a trajectory continued from here drifts from the one
+        never interrupted by a few millimetres over tens of steps. Branch in a second
+        env to keep a replay exact."""
+        holders = self._holders()
+        if len(holders) != len(snap.attributes):
+            raise SimError("snapshot is from an env with another robot set-up")
+        for holder, attributes in zip(holders, snap.attributes, strict=True):
+            for name, value in attributes.items():
+                current = getattr(holder, name, None)
+                if (isinstance(value, np.ndarray) and isinstance(current, np.ndarray)
+                        and current.shape == value.shape):
+                    current[...] = value  # in place: other objects may hold views of it
+                else:
+                    setattr(holder, name, value.copy() if isinstance(value, np.ndarray)
+                            else value)
+        data = self.env.sim.data
+        for name, value in snap.sim.items():
+            getattr(data, name)[...] = value
+        data.time = snap.time
+        self._obs = dict(snap.obs)
+        self.steps = snap.steps
+        self.env.sim.forward()
+
+    def _holders(self) -> list:
+        robot = self.env.robots[0]
+        return [self.env, robot, robot.composite_controller, *robot.part_controllers.values(),
+                *robot.gripper.values()]
+
     def close(self) -> None:
         self.env.close()
+
+
+BUILD_SEED = 0
+
+
+def _seed_globals(seed: int) -> None:
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+_SIM_ARRAYS = ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "mocap_pos", "mocap_quat",
+               "qfrc_applied", "xfrc_applied")
+
+
+def _plain(value) -> bool:
+    return value is None or isinstance(value, (np.ndarray, bool, int, float, str, np.generic))
+
+
+@dataclass
+class SimSnapshot:
+    """:meth:`SimEnv.snapshot`: restore it with :meth:`SimEnv.restore`."""
+
+    attributes: list[dict]
+    sim: dict[str, np.ndarray]
+    time: float
+    obs: dict[str, np.ndarray]
+    steps: int
 
 
 def env_args(tasks: list[str], image_size: int) -> dict:

@@ -199,7 +199,7 @@ def _pick(env: SimEnv, rng: np.random.Generator, body: str, symmetry: float | No
     phases = []
     if pos[2] < _body(env, body)[2] + hover[2] - 0.02:
         # A re-plan after a miss starts low, beside the object: rise before moving over.
-        phases.append(Phase("rise", _from_here(np.zeros(3), z=_body(env, body)[2] + hover[2]),
+        phases.append(Phase("rise", _FromHere(np.zeros(3), z=_body(env, body)[2] + hover[2]),
                             OPEN, tol=0.02))
     return phases + [
         Phase("approach", lambda e: _body(e, body) + offset + hover, OPEN, tol=0.02),
@@ -217,18 +217,24 @@ def _carry_to(body: str, goal: Target) -> Target:
     return target
 
 
-def _from_here(delta: np.ndarray, z: float | None = None) -> Target:
-    """Site target fixed where the phase starts, moved by ``delta`` (or to height ``z``)."""
-    start: list[np.ndarray] = []
+class _FromHere:
+    """Site target fixed where the phase starts, moved by ``delta`` (or to height ``z``).
 
-    def target(env: SimEnv) -> np.ndarray:
-        if not start:
-            start.append(env.eef_pose()[0].copy())
-        goal = start[0] + delta
-        if z is not None:
-            goal[2] = z
+    A class, not a closure, so that ``copy.deepcopy`` of an expert copies where its
+    phase started (`sparc corrections` branches copies of a running expert)."""
+
+    def __init__(self, delta: np.ndarray, z: float | None = None):
+        self.delta, self.z = delta, z
+        self.start: np.ndarray | None = None
+
+    def __call__(self, env: SimEnv) -> np.ndarray:
+        if self.start is None:
+            self.start = env.eef_pose()[0].copy()
+        goal = self.start + self.delta
+        if self.z is not None:
+            goal[2] = self.z
         return goal
-    return target
+
 
 
 def _table_z(env: SimEnv) -> float:
@@ -237,7 +243,7 @@ def _table_z(env: SimEnv) -> float:
 
 def plan_lift(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase], float]:
     phases, yaw = _pick(env, rng, "cube_main", np.pi / 2, grasp_dz=0.0)
-    up = _from_here(np.zeros(3), z=_table_z(env) + rng.uniform(0.10, 0.16))
+    up = _FromHere(np.zeros(3), z=_table_z(env) + rng.uniform(0.10, 0.16))
     phases.append(Phase("lift", up, CLOSED, tol=0.015, speed=0.8, holding="cube_main"))
     return phases, yaw
 
@@ -253,15 +259,15 @@ def plan_stack(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase], floa
     def above(h: float) -> Target:
         return lambda e: _body(e, "cubeB_main") + jitter + np.array([0.0, 0.0, stacked + h])
 
-    up = _from_here(np.zeros(3), z=_table_z(env) + 0.05 + stacked + hover + 0.02)
+    up = _FromHere(np.zeros(3), z=_table_z(env) + 0.05 + stacked + hover + 0.02)
     phases += [
         Phase("lift", up, CLOSED, tol=0.02, speed=0.8, holding="cubeA_main"),
         Phase("over", _carry_to("cubeA_main", above(hover)), CLOSED, tol=0.008, speed=0.8,
               holding="cubeA_main"),
         Phase("lower", _carry_to("cubeA_main", above(drop)), CLOSED, tol=0.004, speed=0.3,
               holding="cubeA_main"),
-        Phase("release", _from_here(np.zeros(3)), OPEN, steps=int(rng.integers(6, 10))),
-        Phase("retreat", _from_here(np.array([0.0, 0.0, 0.08])), OPEN, tol=0.02),
+        Phase("release", _FromHere(np.zeros(3)), OPEN, steps=int(rng.integers(6, 10))),
+        Phase("retreat", _FromHere(np.array([0.0, 0.0, 0.08])), OPEN, tol=0.02),
     ]
     return phases, yaw
 
@@ -288,13 +294,13 @@ def plan_pickplacecan(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase
         return np.array([goal[0], goal[1], rest_z + drop])
 
     phases += [
-        Phase("lift", _from_here(np.zeros(3), z=carry_z), CLOSED, tol=0.03, speed=0.8,
+        Phase("lift", _FromHere(np.zeros(3), z=carry_z), CLOSED, tol=0.03, speed=0.8,
               holding="Can_main"),
         Phase("carry", _carry_to("Can_main", over_goal), CLOSED, tol=0.02, holding="Can_main"),
         Phase("lower", _carry_to("Can_main", at_goal), CLOSED, tol=0.01, speed=0.5,
               holding="Can_main"),
-        Phase("release", _from_here(np.zeros(3)), OPEN, steps=int(rng.integers(6, 10))),
-        Phase("retreat", _from_here(np.array([0.0, 0.0, 0.10])), OPEN, tol=0.02),
+        Phase("release", _FromHere(np.zeros(3)), OPEN, steps=int(rng.integers(6, 10))),
+        Phase("retreat", _FromHere(np.array([0.0, 0.0, 0.10])), OPEN, tol=0.02),
     ]
     return phases, yaw
 

@@ -28,6 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train codec": ("server.codec_train_cli", "train the learned codec"),
     "train policy": ("server.train_cli", "train the default flow-matching policy"),
     "record": ("sim_client.record", "record scripted-expert demonstrations to robomimic HDF5"),
+    "corrections": ("sim_client.corrections", "expert chunks for the states a delayed robot "
+                    "reaches, from the demos (training data for real-time chunking)"),
     "frame": ("sim_client.frame", "render one camera frame of a task to an image file"),
     "experts": ("sim_client.expert_eval", "measure scripted-expert success rates"),
     "eval": ("sim_client.evaluate", "closed-loop policy success per task (lockstep)"),

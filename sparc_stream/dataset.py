@@ -275,6 +275,16 @@ def iter_demos(path: str | os.PathLike, cameras: Sequence[str] | None = None,
             yield _read_one(f["data"][name], name, env_name, cameras, load_images, path)
 
 
+def read_demo(path: str | os.PathLike, name: str, cameras: Sequence[str] | None = None,
+              load_images: bool = True) -> Demo:
+    """One demo of a file by its group name (``demo_<i>``)."""
+    with _open(path) as f:
+        if name not in f["data"]:
+            raise DatasetError(f"{path}: no demo {name!r}")
+        env_name = str(_env_args(f, path).get("env_name", "unknown"))
+        return _read_one(f["data"][name], name, env_name, cameras, load_images, path)
+
+
 def read_demos(path: str | os.PathLike, cameras: Sequence[str] | None = None,
                load_images: bool = True) -> list[Demo]:
     return list(iter_demos(path, cameras=cameras, load_images=load_images))

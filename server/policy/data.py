@@ -25,6 +25,19 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
+class CorrectionData:
+    """Chunks labelled off the demos' own actions (`sparc corrections`): each observes a
+    demo frame, starts with ``delay`` committed actions and goes on with an expert's."""
+
+    frame: np.ndarray  # (M,) int64, index into the ChunkData frames
+    actions: np.ndarray  # (M, chunk, action_dim) float32
+    delay: np.ndarray  # (M,) int64
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+
+@dataclass
 class ChunkData:
     images: np.ndarray  # (N, K, 3, s, s) uint8
     state: np.ndarray  # (N, state_dim) float32
@@ -33,6 +46,7 @@ class ChunkData:
     episode_end: np.ndarray  # (N,) int64, exclusive end of the frame's episode
     instructions: list[str]  # per episode
     tasks: list[str]  # per episode
+    corrections: CorrectionData | None = None
 
     def __len__(self) -> int:
         return len(self.state)
@@ -43,7 +57,15 @@ class ChunkData:
             d = per_task.setdefault(task, {"episodes": 0, "steps": 0})
             d["episodes"] += 1
             d["steps"] += int((self.episode == e).sum())
-        return {"frames": len(self), "episodes": len(self.tasks), "per_task": per_task}
+        out = {"frames": len(self), "episodes": len(self.tasks), "per_task": per_task}
+        if self.corrections is not None:
+            tasks = np.asarray(self.tasks)[self.episode[self.corrections.frame]]
+            out["corrections"] = {t: int((tasks == t).sum()) for t in sorted(set(tasks))}
+        return out
+
+    def episode_starts(self) -> np.ndarray:
+        """First frame index of each episode."""
+        return np.r_[0, np.flatnonzero(np.diff(self.episode)) + 1]
 
 
 def _downscale(frames: np.ndarray, size: int) -> np.ndarray:
@@ -100,4 +122,51 @@ def make_batch(data: ChunkData, index: np.ndarray, chunk: int,
         "instruction_ids": instruction_ids[torch.from_numpy(data.episode[index])],
         "actions": torch.from_numpy(data.actions[steps]),
         "action_mask": torch.from_numpy(valid),
+    }
+
+
+def load_corrections(paths: Sequence[str], data: ChunkData,
+                     demo_keys: Sequence[tuple[str, str]]) -> CorrectionData:
+    """The corrections files' samples, tied to the frames of ``data``; ``demo_keys`` is
+    (resolved demo file, demo name) per episode of ``data``, in order."""
+    import pathlib
+
+    import h5py
+
+    where = {key: e for e, key in enumerate(demo_keys)}
+    starts = data.episode_starts()
+    frames, actions, delays = [], [], []
+    for path in paths:
+        with h5py.File(path, "r") as f:
+            source = str(pathlib.Path(str(f.attrs.get("source", ""))).resolve())
+            for name in f.keys():
+                e = where.get((source, name))
+                if e is None:
+                    raise PolicyInputError(f"{path}: {name} of {source} is not among the "
+                                           f"demonstrations trained on; pass that file to --data")
+                g = f[name]
+                step = np.asarray(g["step"], np.int64)
+                if len(step) and step.max() >= data.episode_end[starts[e]] - starts[e]:
+                    raise PolicyInputError(f"{path}: {name} has steps past its demo's end")
+                frames.append(starts[e] + step)
+                actions.append(np.asarray(g["actions"], np.float32))
+                delays.append(np.asarray(g["delay"], np.int64))
+    if not frames:
+        raise PolicyInputError(f"no corrections in {list(paths)}")
+    return CorrectionData(np.concatenate(frames), np.concatenate(actions),
+                          np.concatenate(delays))
+
+
+def make_correction_batch(data: ChunkData, index: np.ndarray,
+                          instruction_ids: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The ``action_loss`` batch of correction samples ``index``, their delays fixed."""
+    c = data.corrections
+    frames = c.frame[index]
+    return {
+        "images": torch.from_numpy(data.images[frames]).float() / 255.0,
+        "state": torch.from_numpy(data.state[frames]),
+        "instruction_ids": instruction_ids[torch.from_numpy(data.episode[frames])],
+        "actions": torch.from_numpy(c.actions[index]),
+        "action_mask": torch.ones(c.actions[index].shape[:2], dtype=torch.bool),
+        "delay": torch.from_numpy(c.delay[index]),
     }

@@ -28,7 +28,7 @@ from server.policy.checkpoint import (
     save_policy,
     train_state_path,
 )
-from server.policy.data import ChunkData, make_batch, normalization_stats
+from server.policy.data import ChunkData, make_batch, make_correction_batch, normalization_stats
 from server.policy.flow import FlowPolicy, FlowPolicyConfig
 from server.policy.tokenizer import build_vocab
 
@@ -78,6 +78,11 @@ class TrainConfig:
     max_delay: int = field(default=0, metadata={
         "help": "train the committed-prefix conditioning of real-time chunking for delays "
                 "0..D control steps (0: a lockstep-only policy)"})
+    corrections: list[str] = field(default_factory=list, metadata={
+        "help": "`sparc corrections` files for the demos in --data: chunks that finish "
+                "what a committed prefix left undone (needs --max-delay)"})
+    corrections_share: float = field(default=0.5, metadata={
+        "help": "fraction of each batch drawn from --corrections"})
     init: str = field(default="", metadata={
         "help": "start from this policy checkpoint's weights (architecture and normalization "
                 "from it; --max-delay may add delay conditioning) instead of random"})
@@ -89,6 +94,9 @@ class TrainConfig:
                                  f"got {getattr(self, name)}")
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"--ema must be in [0, 1), got {self.ema}")
+        if not 0.0 <= self.corrections_share <= 1.0:
+            raise ValueError(f"--corrections-share must be in [0, 1], got "
+                             f"{self.corrections_share}")
         if self.lr <= 0 or not 0.0 <= self.min_lr_ratio <= 1.0:
             raise ValueError(f"bad learning rate {self.lr} / min ratio {self.min_lr_ratio}")
 
@@ -112,16 +120,24 @@ def lr_at(cfg: TrainConfig, step: int) -> float:
         math.pi * progress)))
 
 
+def _balanced(task_of_sample: np.ndarray) -> np.ndarray:
+    _, inverse, counts = np.unique(task_of_sample, return_inverse=True, return_counts=True)
+    w = 1.0 / counts[inverse]
+    return w / w.sum()
+
+
 def frame_weights(data: ChunkData) -> np.ndarray:
     """Sampling probability per frame such that each task gets the same share.
 
     Lift demos are ~40 steps and PickPlaceCan ~140: drawn by frame, Lift would get a
     sixth of the batches although it has as many demonstrations as the others.
     """
-    task_of_frame = np.asarray(data.tasks)[data.episode]
-    _, inverse, counts = np.unique(task_of_frame, return_inverse=True, return_counts=True)
-    w = 1.0 / counts[inverse]
-    return w / w.sum()
+    return _balanced(np.asarray(data.tasks)[data.episode])
+
+
+def correction_weights(data: ChunkData) -> np.ndarray:
+    """Sampling probability per correction sample, each task the same share."""
+    return _balanced(np.asarray(data.tasks)[data.episode[data.corrections.frame]])
 
 
 def _optimizer(policy: FlowPolicy, cfg: TrainConfig) -> torch.optim.AdamW:
@@ -200,6 +216,15 @@ class Trainer:
             self.ema = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
         self.instruction_ids = self.policy.tokenizer(data.instructions)
         self.frame_weights = frame_weights(data) if cfg.balance_tasks else None
+        self.n_corrections = 0
+        if data.corrections is not None and cfg.corrections_share > 0:
+            longest = int(data.corrections.delay.max())
+            if longest > self.policy.max_delay:
+                raise ValueError(f"corrections commit up to {longest} actions but the policy "
+                                 f"conditions on {self.policy.max_delay}: pass --max-delay "
+                                 f"{longest} or more")
+            self.n_corrections = max(1, round(cfg.batch * cfg.corrections_share))
+            self.correction_weights = correction_weights(data)
 
     def _resume(self, path: pathlib.Path) -> None:
         from safetensors.torch import load_file
@@ -239,7 +264,14 @@ class Trainer:
             index = rng.integers(0, len(self.data), size=cfg.batch)
         else:
             index = rng.choice(len(self.data), size=cfg.batch, p=self.frame_weights)
-        batch = make_batch(self.data, index, self.policy.chunk_size, self.instruction_ids)
+        batch = make_batch(self.data, index[:cfg.batch - self.n_corrections],
+                           self.policy.chunk_size, self.instruction_ids)
+        if self.n_corrections:
+            batch["delay"] = self.policy.sample_delay(len(batch["state"]), gen)
+            picked = rng.choice(len(self.data.corrections), size=self.n_corrections,
+                                p=self.correction_weights)
+            extra = make_correction_batch(self.data, picked, self.instruction_ids)
+            batch = {k: torch.cat([batch[k], extra[k].to(batch[k].dtype)]) for k in batch}
         for g in self.opt.param_groups:
             g["lr"] = lr_at(cfg, step)
         self.policy.train()

@@ -1,0 +1,105 @@
+"""`sparc corrections` on a recorded Lift demo: the replay, the branches, the labels."""
+
+import copy
+
+import h5py
+import numpy as np
+import pytest
+
+pytest.importorskip("robosuite")  # conftest.py set MUJOCO_GL and NUMBA_DISABLE_JIT first
+
+from server import DEFAULT_POLICY  # noqa: E402
+from server.policy import load_policy  # noqa: E402
+from sim_client.corrections import KINDS, CorrectionsConfig, correct_demo  # noqa: E402
+from sim_client.envs import make_env  # noqa: E402
+from sim_client.experts import Expert  # noqa: E402
+from sparc_stream.cli import main  # noqa: E402
+from sparc_stream.config import ConfigError  # noqa: E402
+from sparc_stream.dataset import read_demos  # noqa: E402
+
+pytestmark = pytest.mark.sim
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos") / "lift.hdf5"
+    assert main(["record", "--task", "lift", "--episodes", "1", "--out", str(out),
+                 "--seed-base", "1000"]) == 0
+    (demo,) = read_demos(out)
+    with h5py.File(out, "r") as f:
+        states = np.asarray(f["data"][demo.name]["states"])
+    return demo, states
+
+
+@pytest.fixture(scope="module")
+def envs():
+    pair = [make_env("lift", image_size=128, seed=0, render=False) for _ in range(2)]
+    yield pair
+    for env in pair:
+        env.close()
+
+
+def test_a_snapshot_continues_in_another_env(envs):
+    env, other = envs
+    env.reset(1000)
+    expert = Expert("lift", 1000)
+    for _ in range(15):
+        env.step(expert.act(env))
+    other.reset(7)  # another episode: all of it must be overwritten
+    other.restore(env.snapshot())
+    twin = copy.deepcopy(expert)
+    for _ in range(12):
+        env.step(expert.act(env))
+        other.step(twin.act(other))
+        assert np.linalg.norm(env.eef_pose()[0] - other.eef_pose()[0]) < 1e-3
+    np.testing.assert_allclose(env.state(), other.state(), atol=1e-3)
+
+
+def test_a_copied_expert_keeps_its_own_phase_targets(envs):
+    env, _ = envs
+    env.reset(1000)
+    expert = Expert("lift", 1000)
+    expert.act(env)
+    twin = copy.deepcopy(expert)
+    for phase in twin.phases:  # evaluate every target of the copy, from here
+        phase.target(env)
+    starts = [getattr(p.target, "start", None) for p in expert.phases]
+    assert any(hasattr(p.target, "start") for p in expert.phases)
+    assert all(s is None for s in starts)  # the original's "from here" targets are unset
+
+
+def test_corrections_label_with_the_experts_rows_from_where_the_prefix_leaves(recorded, envs):
+    demo, states = recorded
+    env, branch = envs
+    policy = load_policy(DEFAULT_POLICY)
+    cfg = CorrectionsConfig(data=["x"], max_delay=4, every=5)
+    c = correct_demo(env, branch, policy, demo, states, cfg, policy.chunk_size)
+    np.testing.assert_array_equal(c.step, np.arange(0, len(demo), 5))
+    assert c.actions.shape == (len(c.step), policy.chunk_size, 7)
+    assert 1 <= c.delay.min() and c.delay.max() <= 4
+    assert set(c.kind) <= set(range(len(KINDS))) and len(set(c.kind)) > 1
+    for i in np.flatnonzero(c.kind == KINDS.index("hold")):
+        assert not c.actions[i, :c.delay[i], :6].any()  # the arm held still
+    # Each label is what the expert, run straight from the reset, does after the prefix.
+    i = int(np.argmax(c.step >= 10))
+    step, d = int(c.step[i]), int(c.delay[i])
+    env.reset(int(demo.seed))
+    expert = Expert("lift", int(demo.seed))
+    expert.reset(env)
+    for _ in range(step):
+        env.step(expert.act(env))
+    for action in c.actions[i, :d]:
+        env.step(action)
+    for row in c.actions[i, d:d + 4]:
+        action = expert.act(env)
+        np.testing.assert_allclose(row, action, atol=2e-3)
+        env.step(action)
+
+
+def test_a_replay_that_leaves_the_recording_is_refused(recorded, envs):
+    demo, states = recorded
+    bent = states.copy()
+    bent[12, 1] += 0.01
+    with pytest.raises(ConfigError, match="left the recorded trajectory at step 12"):
+        correct_demo(*envs, load_policy(DEFAULT_POLICY), demo, bent,
+                     CorrectionsConfig(data=["x"], every=50), 16)
