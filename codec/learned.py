@@ -81,7 +81,7 @@ def analyse(model, images: Sequence[np.ndarray]) -> tuple[torch.Tensor, torch.Te
 
 
 @dataclasses.dataclass
-class _Pending:
+class _Unsynthesized:
     """A frame decoded up to the synthesis transform (SparcDecoder._entropy_decode)."""
 
     frame: Frame
@@ -135,7 +135,7 @@ def decode_batch(decoders: Sequence[SparcDecoder], frames: Sequence[Frame],
     if len({id(d.model) for d in decoders}) > 1:
         raise InputError("batched decoders must share one model")
     out: list[np.ndarray | Exception] = []
-    pending: dict[int, _Pending] = {}
+    pending: dict[int, _Unsynthesized] = {}
     for i, (dec, frame) in enumerate(zip(decoders, frames, strict=True)):
         got = outcome(dec._entropy_decode, frame, state)
         out.append(got if isinstance(got, Exception) else None)
@@ -299,7 +299,7 @@ class SparcDecoder(_Learned, StreamDecoder):
         image = self.model.synthesize(pending.y_hat)[0]
         return self._finish(pending, image, (time.perf_counter() - t0) * 1e3)
 
-    def _entropy_decode(self, frame: Frame, state: np.ndarray | None) -> _Pending:
+    def _entropy_decode(self, frame: Frame, state: np.ndarray | None) -> _Unsynthesized:
         """Everything of a decode up to the synthesis transform: check the frame, decode
         its bits, derive the coding state. The stream's memory is not touched yet."""
         self.check_frame(frame)
@@ -348,9 +348,11 @@ class SparcDecoder(_Learned, StreamDecoder):
         t3 = time.perf_counter()
         t.update(hyper_entropy_dec_ms=(t1 - t0) * 1e3, entropy_dec_ms=(t3 - t2) * 1e3,
                  decode_ms=(t3 - t0) * 1e3)
-        return _Pending(frame, cs, symbols, z_sym, masked_y_hat(symbols, cs.means, cs.mask), t)
+        y_hat = masked_y_hat(symbols, cs.means, cs.mask)
+        return _Unsynthesized(frame, cs, symbols, z_sym, y_hat, t)
 
-    def _finish(self, pending: _Pending, image: np.ndarray, synthesis_ms: float) -> np.ndarray:
+    def _finish(self, pending: _Unsynthesized, image: np.ndarray,
+                synthesis_ms: float) -> np.ndarray:
         """Commit a decoded frame to the stream's memory once its image exists."""
         cs = pending.state
         self.memory.push(cs.u)

@@ -345,9 +345,8 @@ def check_protocol(args: argparse.Namespace, policy) -> None:
     if not 0 <= args.delay <= args.execute or args.execute + args.delay > policy.chunk_size:
         raise EvalError(f"--delay {args.delay} must be in [0, --execute {args.execute}] and "
                         f"leave execute + delay <= the chunk size {policy.chunk_size}")
-    max_delay = getattr(policy, "max_delay", 0)
-    if args.guidance == "rtc":
-        max_delay = policy.chunk_size - args.execute  # guidance takes any prefix
+    # What the policy takes: its trained max_delay, or with RTC guidance a chunk less one.
+    max_delay = getattr(policy, "max_committed", getattr(policy, "max_delay", 0))
     if args.committed == "pass" and args.delay > max_delay:
         raise EvalError(f"--committed pass: the policy conditions on at most {max_delay} "
                         f"committed actions, --delay is {args.delay}")

@@ -163,7 +163,7 @@ def split_codec_options(codec: str, options: dict[str, str]) -> tuple[dict, dict
 
 
 def _batch(args) -> list[str]:
-    return ["--batch-cameras"] if getattr(args, "batch_cameras", False) else []
+    return ["--batch-cameras"] if args.batch_cameras else []
 
 
 def _kv(options: dict[str, str]) -> list[str]:
@@ -214,7 +214,7 @@ def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib
                 "--extra-latency-ms", str(args.extra_latency_ms),
                 "--extra-jitter-ms", str(args.extra_jitter_ms), "--committed", args.committed,
                 "--max-in-flight", str(args.max_in_flight),
-                *(["--hold-for-answer"] if getattr(args, "hold_for_answer", False) else []),
+                *(["--hold-for-answer"] if args.hold_for_answer else []),
                 "--results-json", str(workdir / "sim.json"),
                 "--startup-timeout-s", str(args.startup_timeout),
                 *(["--rerun", str(workdir / "sim.rrd")] if args.rerun else []),

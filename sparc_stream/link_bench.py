@@ -225,7 +225,7 @@ def daemon_namespace(args, run_mode: str, codec: str, weights: str) -> argparse.
         task=args.task, episodes=args.episodes, seed=args.seed, run_mode=run_mode,
         control_freq=args.control_freq, aggregation=args.aggregation, extra_latency_ms=0.0,
         extra_jitter_ms=0.0, committed=args.committed, max_in_flight=args.max_in_flight,
-        guidance=args.guidance,
+        guidance=args.guidance, hold_for_answer=False, batch_cameras=False,
         codec=codec, codec_weights=weights,
         policy_path=args.policy_path, image_size=args.image_size, threads=args.threads,
         rerun=None, startup_timeout=args.startup_timeout, timeout=timeout,
