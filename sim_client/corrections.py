@@ -99,6 +99,20 @@ def _prefix(kind: str, d: int, step: int, actions: np.ndarray, tail: np.ndarray 
     return out
 
 
+def expert_rows(branch, snap, prefix: np.ndarray, expert, n: int) -> np.ndarray:
+    """In ``branch`` from ``snap``: execute ``prefix``, then let ``expert`` (not used
+    elsewhere: pass a copy) act ``n`` steps; the prefix and the expert's rows, (d + n, 7)."""
+    branch.restore(snap)
+    for action in prefix:
+        branch.step(action)
+    rows = []
+    for _ in range(n):
+        action = expert.act(branch)
+        rows.append(action.astype(np.float32))
+        branch.step(action)
+    return np.concatenate([np.asarray(prefix, np.float32).reshape(-1, 7), np.stack(rows)])
+
+
 def correct_demo(env, branch, policy, demo, states: np.ndarray, cfg: CorrectionsConfig,
                  chunk: int) -> DemoCorrections:
     """Replay ``demo`` with its expert in ``env`` and branch into ``branch`` (same task)."""
@@ -134,16 +148,9 @@ def correct_demo(env, branch, policy, demo, states: np.ndarray, cfg: Corrections
                 tail = tails[source]
                 d = min(d, len(tail))
             prefix = _prefix(kind, d, step, demo.actions, tail, rng)
-            branch.restore(env.snapshot())
-            follower = copy.deepcopy(expert)
-            for action in prefix:
-                branch.step(action)
-            labels = []
-            for _ in range(chunk - d):
-                action = follower.act(branch)
-                labels.append(action.astype(np.float32))
-                branch.step(action)
-            rows.append((step, d, KINDS.index(kind), np.concatenate([prefix, np.stack(labels)])))
+            chunk_rows = expert_rows(branch, env.snapshot(), prefix, copy.deepcopy(expert),
+                                     chunk - d)
+            rows.append((step, d, KINDS.index(kind), chunk_rows))
         action = expert.act(env)
         env.step(action)
     return DemoCorrections(

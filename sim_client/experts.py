@@ -127,6 +127,23 @@ class Expert:
         self.gain = float(self.rng.uniform(0.8, 1.2)) * self.gain_scale
         self.jitter = float(self.rng.uniform(0.0, 0.06))
 
+    GRASP_DISTANCE = 0.02  # m: the object is between the fingers
+    CLOSED_GAP = 0.055  # m between the fingers: closed on the object (open: ~0.08)
+
+    def resume(self, env: SimEnv) -> None:
+        """Plan from the env's current state in the middle of a task (someone else drove
+        it here): as :meth:`reset`, but with the object between the fingers start at the
+        grasp, and with it held at the first phase that carries it."""
+        self.reset(env)
+        carrying = next((i for i, p in enumerate(self.phases) if p.holding), None)
+        if carrying is None or carrying == 0:
+            return
+        body = self.phases[carrying].holding
+        if np.linalg.norm(_body(env, body) - env.eef_pose()[0]) < self.GRASP_DISTANCE:
+            qpos = env.state()[7:9]  # the two finger joints
+            closed = float(qpos[0] - qpos[1]) < self.CLOSED_GAP
+            self.index = carrying if closed else carrying - 1
+
     def act(self, env: SimEnv) -> np.ndarray:
         if not self.phases:
             self.reset(env)

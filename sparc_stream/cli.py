@@ -30,6 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("sim_client.record", "record scripted-expert demonstrations to robomimic HDF5"),
     "corrections": ("sim_client.corrections", "expert chunks for the states a delayed robot "
                     "reaches, from the demos (training data for real-time chunking)"),
+    "dagger": ("sim_client.dagger", "the policy drives under a replayed delay, the expert "
+               "labels each observation (training data for real-time chunking)"),
     "frame": ("sim_client.frame", "render one camera frame of a task to an image file"),
     "experts": ("sim_client.expert_eval", "measure scripted-expert success rates"),
     "eval": ("sim_client.evaluate", "closed-loop policy success per task (lockstep)"),

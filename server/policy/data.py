@@ -47,6 +47,9 @@ class ChunkData:
     instructions: list[str]  # per episode
     tasks: list[str]  # per episode
     corrections: CorrectionData | None = None
+    # Frames from here on came with corrections (`sparc dagger`): they have no expert
+    # chunk of their own and are never drawn as demo samples. None: all are demo frames.
+    demo_frames: int | None = None
 
     def __len__(self) -> int:
         return len(self.state)
@@ -128,33 +131,66 @@ def make_batch(data: ChunkData, index: np.ndarray, chunk: int,
 def load_corrections(paths: Sequence[str], data: ChunkData,
                      demo_keys: Sequence[tuple[str, str]]) -> CorrectionData:
     """The corrections files' samples, tied to the frames of ``data``; ``demo_keys`` is
-    (resolved demo file, demo name) per episode of ``data``, in order."""
+    (resolved demo file, demo name) per episode of ``data``, in order. Groups that carry
+    their own frames (`sparc dagger`) are appended to ``data`` as frames of their own."""
     import pathlib
 
     import h5py
 
     where = {key: e for e, key in enumerate(demo_keys)}
     starts = data.episode_starts()
+    if data.demo_frames is None:
+        data.demo_frames = len(data)
     frames, actions, delays = [], [], []
     for path in paths:
         with h5py.File(path, "r") as f:
             source = str(pathlib.Path(str(f.attrs.get("source", ""))).resolve())
             for name in f.keys():
-                e = where.get((source, name))
-                if e is None:
-                    raise PolicyInputError(f"{path}: {name} of {source} is not among the "
-                                           f"demonstrations trained on; pass that file to --data")
                 g = f[name]
                 step = np.asarray(g["step"], np.int64)
-                if len(step) and step.max() >= data.episode_end[starts[e]] - starts[e]:
+                if "images" in g:
+                    start = _append_frames(data, g, f"{path}:{name}")
+                else:
+                    e = where.get((source, name))
+                    if e is None:
+                        raise PolicyInputError(f"{path}: {name} of {source} is not among the "
+                                               f"demonstrations trained on; pass that file to "
+                                               f"--data")
+                    start = starts[e]
+                if len(step) and step.max() >= data.episode_end[start] - start:
                     raise PolicyInputError(f"{path}: {name} has steps past its demo's end")
-                frames.append(starts[e] + step)
+                frames.append(start + step)
                 actions.append(np.asarray(g["actions"], np.float32))
                 delays.append(np.asarray(g["delay"], np.int64))
     if not frames:
         raise PolicyInputError(f"no corrections in {list(paths)}")
     return CorrectionData(np.concatenate(frames), np.concatenate(actions),
                           np.concatenate(delays))
+
+
+def _append_frames(data: ChunkData, g, where: str) -> int:
+    """Append a self-contained group's frames to ``data`` as one more episode; its start."""
+    cameras = data.images.shape[1]
+    names = list(g["images"].keys())
+    if len(names) != cameras:
+        raise PolicyInputError(f"{where}: {len(names)} cameras, the demos have {cameras}")
+    from sparc_stream.types import CAMERAS
+
+    order = [c for c in CAMERAS if c in names] or sorted(names)
+    images = np.stack([_downscale(np.asarray(g["images"][c]), data.images.shape[-1])
+                       for c in order], axis=1)
+    state = np.asarray(g["state"], np.float32)
+    start, n = len(data), len(state)
+    instruction = str(g.attrs["instruction"])
+    data.instructions.append(instruction)
+    data.tasks.append(str(g.attrs["task"]))
+    data.images = np.concatenate([data.images, images])
+    data.state = np.concatenate([data.state, state])
+    data.actions = np.concatenate([data.actions, np.zeros((n, data.actions.shape[1]),
+                                                          np.float32)])
+    data.episode = np.concatenate([data.episode, np.full(n, len(data.tasks) - 1, np.int64)])
+    data.episode_end = np.concatenate([data.episode_end, np.full(n, start + n, np.int64)])
+    return start
 
 
 def make_correction_batch(data: ChunkData, index: np.ndarray,

@@ -132,7 +132,8 @@ def frame_weights(data: ChunkData) -> np.ndarray:
     Lift demos are ~40 steps and PickPlaceCan ~140: drawn by frame, Lift would get a
     sixth of the batches although it has as many demonstrations as the others.
     """
-    return _balanced(np.asarray(data.tasks)[data.episode])
+    w = _balanced(np.asarray(data.tasks)[data.episode[:data.demo_frames]])
+    return np.concatenate([w, np.zeros(len(data) - len(w))])
 
 
 def correction_weights(data: ChunkData) -> np.ndarray:
@@ -261,7 +262,7 @@ class Trainer:
         rng = np.random.default_rng([cfg.seed, step])
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
         if self.frame_weights is None:
-            index = rng.integers(0, len(self.data), size=cfg.batch)
+            index = rng.integers(0, self.data.demo_frames or len(self.data), size=cfg.batch)
         else:
             index = rng.choice(len(self.data), size=cfg.batch, p=self.frame_weights)
         batch = make_batch(self.data, index[:cfg.batch - self.n_corrections],

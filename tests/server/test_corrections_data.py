@@ -88,3 +88,29 @@ def test_training_draws_its_share_of_each_batch_from_the_corrections(tmp_path, d
     short = _train_config(tmp_path / "short", max_delay=1, chunk_size=CHUNK)
     with pytest.raises(ValueError, match="--max-delay 2"):
         Trainer(short, data, CAMERAS, IMAGE)
+
+
+def test_corrections_with_their_own_frames_are_appended_and_never_drawn_as_demos(tmp_path,
+                                                                                demos):
+    from server.policy.trainer import frame_weights
+
+    data = build_chunk_data(demos, CAMERAS, 16)
+    n = len(data)
+    rng = np.random.default_rng(1)
+    with h5py.File(tmp_path / "d.hdf5", "w") as f:
+        g = f.create_group("rollout_5")
+        g.attrs.update(task="stack", instruction=demos[-1].instruction)
+        for c in CAMERAS:
+            g[f"images/{c}"] = rng.integers(0, 256, (3, IMAGE, IMAGE, 3), dtype=np.uint8)
+        g["state"] = rng.normal(size=(3, data.state.shape[1])).astype(np.float32)
+        g["step"] = np.arange(3)
+        g["delay"] = np.array([0, 2, 1])
+        g["actions"] = rng.uniform(-1, 1, (3, CHUNK, ACTION_DIM)).astype(np.float32)
+        state = g["state"][:]
+    c = load_corrections([str(tmp_path / "d.hdf5")], data, _keys(tmp_path, demos)[1])
+    np.testing.assert_array_equal(c.frame, [n, n + 1, n + 2])
+    np.testing.assert_array_equal(data.state[n:], state)
+    assert data.images.shape[0] == n + 3 and data.tasks[-1] == "stack"
+    assert data.demo_frames == n
+    w = frame_weights(data)
+    assert w.shape == (n + 3,) and not w[n:].any() and w.sum() == pytest.approx(1.0)

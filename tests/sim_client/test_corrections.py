@@ -103,3 +103,43 @@ def test_a_replay_that_leaves_the_recording_is_refused(recorded, envs):
     with pytest.raises(ConfigError, match="left the recorded trajectory at step 12"):
         correct_demo(*envs, load_policy(DEFAULT_POLICY), demo, bent,
                      CorrectionsConfig(data=["x"], every=50), 16)
+
+
+def test_a_resumed_expert_picks_up_where_the_robot_is(envs):
+    env, _ = envs
+    env.reset(1000)
+    fresh = Expert("lift", 1)
+    fresh.resume(env)
+    assert fresh.phase == "approach"  # nothing in hand: the task from the start
+    driver = Expert("lift", 1000)
+    driver.reset(env)
+    seen = {}
+    while driver.phase != "done" and env.steps < 120:
+        env.step(driver.act(env))
+        if driver.phase in ("grasp", "lift") and driver.phase not in seen:
+            resumed = Expert("lift", 2)
+            resumed.resume(env)
+            seen[driver.phase] = resumed.phase
+    # Fingers around the cube, still open: close them; closed on it: carry it.
+    assert seen["lift"] == "lift"
+    assert seen["grasp"] in ("grasp", "lift")
+
+
+def test_dagger_labels_every_observation_the_policy_reaches(envs):
+    from sim_client.dagger import rollout
+
+    policy = load_policy(DEFAULT_POLICY)
+    render = make_env("lift", image_size=policy.image_size, seed=0)
+    try:
+        r = rollout(render, envs[1], policy, seed=42, delay=0, execute=8)
+        assert r.success  # the shipped policy lifts this cube in lockstep
+        m = len(r.state)
+        assert r.actions.shape == (m, policy.chunk_size, 7) and not r.delays.any()
+        assert all(im.shape == (m, 128, 128, 3) for im in r.images.values())
+        render.reset(42)
+        expert = Expert("lift", 42 * 1000)
+        expert.resume(render)
+        np.testing.assert_allclose(r.actions[0, 0], expert.act(render), atol=1e-5)
+        assert np.abs(r.actions[1:, :, :3]).sum() > 0  # the expert moves, chunk after chunk
+    finally:
+        render.close()
