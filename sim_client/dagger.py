@@ -76,7 +76,9 @@ def rollout(env, branch, policy, seed: int, delay: int, execute: int) -> Rollout
         obs = env.observe(with_images=True)
         committed = None if previous is None else previous[execute:execute + delay]
         prefix = np.zeros((0, 7), np.float32) if committed is None else committed
-        expert = Expert(env.task, seed * 1000 + steps)
+        # One seed per episode: every observation's re-plan draws the same hover heights,
+        # grasp offsets and speed, so neighbouring labels follow one plan, as a demo does.
+        expert = Expert(env.task, seed)
         snap = env.snapshot()
         branch.restore(snap)
         for action in prefix:

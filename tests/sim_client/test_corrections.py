@@ -137,7 +137,7 @@ def test_dagger_labels_every_observation_the_policy_reaches(envs):
         assert r.actions.shape == (m, policy.chunk_size, 7) and not r.delays.any()
         assert all(im.shape == (m, 128, 128, 3) for im in r.images.values())
         render.reset(42)
-        expert = Expert("lift", 42 * 1000)
+        expert = Expert("lift", 42)
         expert.resume(render)
         np.testing.assert_allclose(r.actions[0, 0], expert.act(render), atol=1e-5)
         assert np.abs(r.actions[1:, :, :3]).sum() > 0  # the expert moves, chunk after chunk
