@@ -29,6 +29,18 @@ from sparc_stream.types import ACTION_DIM, CAMERAS, STATE_KEYS, Observation  # n
 
 log = logging.getLogger(__name__)
 
+
+class _KnownMissingParts(logging.Filter):
+    """robosuite warns at every env build that its default composite controller names
+    parts a Panda does not have (legs, head, torso, base, left arm): true, and noise in
+    every progress bar."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "but the robot does not have this component" not in record.getMessage()
+
+
+logging.getLogger("robosuite_logs").addFilter(_KnownMissingParts())
+
 # robosuite's default ("opengl") convention returns images upside down.
 macros.IMAGE_CONVENTION = "opencv"
 

@@ -162,3 +162,9 @@ def test_the_gain_scales_the_experts_orientation_steering(lift):
     assert half.gain == pytest.approx(0.5 * full.gain)  # the same seed's speed noise
     with pytest.raises(SimError, match="gain"):
         Expert("lift", 1000, gain=0)
+
+
+def test_building_an_env_does_not_warn_about_parts_a_panda_lacks(caplog):
+    with caplog.at_level("WARNING", logger="robosuite_logs"):
+        make_env("lift", image_size=16, seed=0, render=False).close()
+    assert not [r for r in caplog.records if "does not have this component" in r.getMessage()]
