@@ -42,7 +42,6 @@ distortion, one line per ladder (:func:`codec.streams.family`).
 from __future__ import annotations
 
 import argparse
-import glob
 import json
 import logging
 import pathlib
@@ -52,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from server import DEFAULT_POLICY
-from sparc_stream.config import ConfigError
+from sparc_stream.config import ConfigError, expand_patterns
 
 log = logging.getLogger(__name__)
 
@@ -362,7 +361,7 @@ def run(args: argparse.Namespace) -> int:
     if args.spacing < 1:
         raise ConfigError("--spacing must be positive")
     todo = settings(args)
-    files = [m for pat in args.frames for m in (sorted(glob.glob(pat)) or [pat])]
+    files = [str(f) for f in expand_patterns(args.frames)]
     missing = [f for f in files if not pathlib.Path(f).exists()]
     if missing:
         raise ConfigError(f"--frames: no such file(s) {missing}; `sparc record` makes them")

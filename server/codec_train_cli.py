@@ -24,12 +24,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import glob
 import json
 import logging
 import pathlib
 
-from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_from_args
+from sparc_stream.config import (
+    ConfigError,
+    add_dataclass_arguments,
+    dataclass_from_args,
+    expand_patterns,
+)
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +83,7 @@ def _stage_config(cls: type, args: argparse.Namespace, stage: str, allow: tuple 
 
 
 def _files(patterns: list[str], what: str) -> list[str]:
-    files = [m for pat in patterns for m in (sorted(glob.glob(pat)) or [pat])]
+    files = [str(f) for f in expand_patterns(patterns)]
     missing = [f for f in files if not pathlib.Path(f).exists()]
     if not files or missing:
         raise ConfigError(f"{what}: no such demo file(s) {missing or patterns}; "

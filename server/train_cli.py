@@ -11,7 +11,6 @@ from the latest one, bit for bit as if never interrupted.
 from __future__ import annotations
 
 import argparse
-import glob
 import logging
 import pathlib
 
@@ -21,7 +20,7 @@ from tqdm import tqdm
 from server.policy.base import PolicyInputError
 from server.policy.data import build_chunk_data, load_corrections
 from server.policy.trainer import TrainConfig, Trainer
-from sparc_stream.config import add_dataclass_arguments, dataclass_from_args
+from sparc_stream.config import add_dataclass_arguments, dataclass_from_args, expand_patterns
 from sparc_stream.types import CAMERAS
 
 log = logging.getLogger(__name__)
@@ -32,10 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _files(patterns: list[str]) -> list[pathlib.Path]:
-    files = []
-    for pattern in patterns:
-        matches = sorted(glob.glob(pattern)) or [pattern]
-        files.extend(pathlib.Path(m) for m in matches)
+    files = expand_patterns(patterns)
     missing = [str(f) for f in files if not f.exists()]
     if not files or missing:
         raise PolicyInputError(f"no demonstration files {missing or patterns}")

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import glob
 import pathlib
 import tomllib
 import types
@@ -234,3 +235,9 @@ def _coerce(name: str, tp: Any, v: Any, f: dataclasses.Field | None, source: str
     if choices is not None and out not in choices:
         raise ConfigError(f"option {name} in {source}: {out!r} is not one of {tuple(choices)}")
     return out
+
+
+def expand_patterns(patterns: list[str]) -> list[pathlib.Path]:
+    """Each shell pattern's matches in sorted order, or the pattern itself where nothing
+    matches (so that the caller's "no such file" names it)."""
+    return [pathlib.Path(m) for pat in patterns for m in (sorted(glob.glob(pat)) or [pat])]
