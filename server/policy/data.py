@@ -141,6 +141,7 @@ def load_corrections(paths: Sequence[str], data: ChunkData,
     starts = data.episode_starts()
     if data.demo_frames is None:
         data.demo_frames = len(data)
+    own = _OwnFrames(data)
     frames, actions, delays = [], [], []
     for path in paths:
         with h5py.File(path, "r") as f:
@@ -149,48 +150,69 @@ def load_corrections(paths: Sequence[str], data: ChunkData,
                 g = f[name]
                 step = np.asarray(g["step"], np.int64)
                 if "images" in g:
-                    start = _append_frames(data, g, f"{path}:{name}")
+                    start, end = own.add(g, f"{path}:{name}")
                 else:
                     e = where.get((source, name))
                     if e is None:
                         raise PolicyInputError(f"{path}: {name} of {source} is not among the "
                                                f"demonstrations trained on; pass that file to "
                                                f"--data")
-                    start = starts[e]
-                if len(step) and step.max() >= data.episode_end[start] - start:
+                    start, end = starts[e], data.episode_end[starts[e]]
+                if len(step) and step.max() >= end - start:
                     raise PolicyInputError(f"{path}: {name} has steps past its demo's end")
                 frames.append(start + step)
                 actions.append(np.asarray(g["actions"], np.float32))
                 delays.append(np.asarray(g["delay"], np.int64))
     if not frames:
         raise PolicyInputError(f"no corrections in {list(paths)}")
+    own.append_to(data)
     return CorrectionData(np.concatenate(frames), np.concatenate(actions),
                           np.concatenate(delays))
 
 
-def _append_frames(data: ChunkData, g, where: str) -> int:
-    """Append a self-contained group's frames to ``data`` as one more episode; its start."""
-    cameras = data.images.shape[1]
-    names = list(g["images"].keys())
-    if len(names) != cameras:
-        raise PolicyInputError(f"{where}: {len(names)} cameras, the demos have {cameras}")
-    from sparc_stream.types import CAMERAS
+class _OwnFrames:
+    """Frames that came with corrections (`sparc dagger` groups), one episode per group,
+    gathered so that ``data``'s arrays grow once, not once per group."""
 
-    order = [c for c in CAMERAS if c in names] or sorted(names)
-    images = np.stack([_downscale(np.asarray(g["images"][c]), data.images.shape[-1])
-                       for c in order], axis=1)
-    state = np.asarray(g["state"], np.float32)
-    start, n = len(data), len(state)
-    instruction = str(g.attrs["instruction"])
-    data.instructions.append(instruction)
-    data.tasks.append(str(g.attrs["task"]))
-    data.images = np.concatenate([data.images, images])
-    data.state = np.concatenate([data.state, state])
-    data.actions = np.concatenate([data.actions, np.zeros((n, data.actions.shape[1]),
-                                                          np.float32)])
-    data.episode = np.concatenate([data.episode, np.full(n, len(data.tasks) - 1, np.int64)])
-    data.episode_end = np.concatenate([data.episode_end, np.full(n, start + n, np.int64)])
-    return start
+    def __init__(self, data: ChunkData):
+        self.first, self.size = len(data), data.images.shape[-1]
+        self.cameras = data.images.shape[1]
+        self.images, self.state, self.tasks, self.instructions = [], [], [], []
+        self.n = 0
+
+    def add(self, g, where: str) -> tuple[int, int]:
+        """Take a group's frames; their (start, end) frame indices once appended."""
+        from sparc_stream.types import CAMERAS
+
+        names = set(g["images"].keys())
+        if len(names) != self.cameras or not names <= set(CAMERAS):
+            raise PolicyInputError(f"{where}: cameras {sorted(names)}, the demos have "
+                                   f"{self.cameras} of {list(CAMERAS)}")
+        order = [c for c in CAMERAS if c in names]
+        self.images.append(np.stack([_downscale(np.asarray(g["images"][c]), self.size)
+                                     for c in order], axis=1))
+        self.state.append(np.asarray(g["state"], np.float32))
+        self.tasks.append(str(g.attrs["task"]))
+        self.instructions.append(str(g.attrs["instruction"]))
+        start = self.first + self.n
+        self.n += len(self.state[-1])
+        return start, start + len(self.state[-1])
+
+    def append_to(self, data: ChunkData) -> None:
+        if not self.n:
+            return
+        first_episode = len(data.tasks)
+        lengths = [len(s) for s in self.state]
+        ends = self.first + np.cumsum(lengths)
+        data.instructions.extend(self.instructions)
+        data.tasks.extend(self.tasks)
+        data.images = np.concatenate([data.images, *self.images])
+        data.state = np.concatenate([data.state, *self.state])
+        data.actions = np.concatenate([data.actions, np.zeros((self.n, data.actions.shape[1]),
+                                                              np.float32)])
+        data.episode = np.concatenate([data.episode, np.repeat(
+            np.arange(first_episode, first_episode + len(lengths)), lengths)])
+        data.episode_end = np.concatenate([data.episode_end, np.repeat(ends, lengths)])
 
 
 def make_correction_batch(data: ChunkData, index: np.ndarray,

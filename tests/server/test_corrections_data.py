@@ -107,10 +107,23 @@ def test_corrections_with_their_own_frames_are_appended_and_never_drawn_as_demos
         g["delay"] = np.array([0, 2, 1])
         g["actions"] = rng.uniform(-1, 1, (3, CHUNK, ACTION_DIM)).astype(np.float32)
         state = g["state"][:]
-    c = load_corrections([str(tmp_path / "d.hdf5")], data, _keys(tmp_path, demos)[1])
-    np.testing.assert_array_equal(c.frame, [n, n + 1, n + 2])
-    np.testing.assert_array_equal(data.state[n:], state)
-    assert data.images.shape[0] == n + 3 and data.tasks[-1] == "stack"
+    with h5py.File(tmp_path / "e.hdf5", "w") as f:  # a second file: a second episode
+        g = f.create_group("rollout_9")
+        g.attrs.update(task="lift", instruction=demos[0].instruction)
+        for c in CAMERAS:
+            g[f"images/{c}"] = rng.integers(0, 256, (2, IMAGE, IMAGE, 3), dtype=np.uint8)
+        g["state"] = rng.normal(size=(2, data.state.shape[1])).astype(np.float32)
+        g["step"] = np.array([1])
+        g["delay"] = np.array([1])
+        g["actions"] = rng.uniform(-1, 1, (1, CHUNK, ACTION_DIM)).astype(np.float32)
+    episodes = len(data.tasks)
+    c = load_corrections([str(tmp_path / "d.hdf5"), str(tmp_path / "e.hdf5")], data,
+                         _keys(tmp_path, demos)[1])
+    np.testing.assert_array_equal(c.frame, [n, n + 1, n + 2, n + 4])
+    np.testing.assert_array_equal(data.state[n:n + 3], state)
+    assert data.images.shape[0] == n + 5 and data.tasks[-2:] == ["stack", "lift"]
+    np.testing.assert_array_equal(data.episode[n:], [episodes] * 3 + [episodes + 1] * 2)
+    np.testing.assert_array_equal(data.episode_end[n:], [n + 3] * 3 + [n + 5] * 2)
     assert data.demo_frames == n
     w = frame_weights(data)
-    assert w.shape == (n + 3,) and not w[n:].any() and w.sum() == pytest.approx(1.0)
+    assert w.shape == (n + 5,) and not w[n:].any() and w.sum() == pytest.approx(1.0)
