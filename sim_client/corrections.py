@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import glob
 import logging
 import multiprocessing
 import os
@@ -41,7 +40,13 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_from_args
+from sparc_stream.config import (
+    ConfigError,
+    add_dataclass_arguments,
+    dataclass_from_args,
+    expand_patterns,
+)
+from sparc_stream.dataset import read_env_args
 
 log = logging.getLogger(__name__)
 
@@ -99,12 +104,16 @@ def _prefix(kind: str, d: int, step: int, actions: np.ndarray, tail: np.ndarray 
     return out
 
 
-def expert_rows(branch, snap, prefix: np.ndarray, expert, n: int) -> np.ndarray:
+def expert_rows(branch, snap, prefix: np.ndarray, expert, n: int,
+                resume: bool = False) -> np.ndarray:
     """In ``branch`` from ``snap``: execute ``prefix``, then let ``expert`` (not used
-    elsewhere: pass a copy) act ``n`` steps; the prefix and the expert's rows, (d + n, 7)."""
+    elsewhere: pass a copy) act ``n`` steps, re-planned where the prefix left the robot
+    if ``resume`` (:meth:`Expert.resume`); the prefix and the expert's rows, (d + n, 7)."""
     branch.restore(snap)
     for action in prefix:
         branch.step(action)
+    if resume:
+        expert.resume(branch)
     rows = []
     for _ in range(n):
         action = expert.act(branch)
@@ -114,15 +123,16 @@ def expert_rows(branch, snap, prefix: np.ndarray, expert, n: int) -> np.ndarray:
 
 
 def correct_demo(env, branch, policy, demo, states: np.ndarray, cfg: CorrectionsConfig,
-                 chunk: int) -> DemoCorrections:
-    """Replay ``demo`` with its expert in ``env`` and branch into ``branch`` (same task)."""
+                 chunk: int, *, gain: float) -> DemoCorrections:
+    """Replay ``demo`` with its expert, at the ``gain`` it was recorded with, in ``env``
+    and branch into ``branch`` (same task)."""
     from sim_client.experts import Expert
     from sparc_stream.types import Observation
 
     if demo.seed is None:
         raise ConfigError(f"{demo.name}: no seed recorded, its expert cannot be replayed")
     env.reset(int(demo.seed))
-    expert = Expert(demo.task, int(demo.seed), float(demo.attrs.get("expert_gain", 1.0)))
+    expert = Expert(demo.task, int(demo.seed), gain)
     expert.reset(env)
     rng = np.random.default_rng([cfg.seed, int(demo.seed)])
     rows: list[tuple[int, int, int, np.ndarray]] = []
@@ -171,7 +181,7 @@ def _init_worker(policy_path: str) -> None:
     _WORKER.update(policy=load_policy(policy_path), envs={})
 
 
-def _worker(path: str, name: str, cfg: CorrectionsConfig) -> DemoCorrections:
+def _worker(path: str, name: str, cfg: CorrectionsConfig, gain: float) -> DemoCorrections:
     from sim_client.envs import make_env
     from sparc_stream.dataset import read_demo
 
@@ -184,7 +194,8 @@ def _worker(path: str, name: str, cfg: CorrectionsConfig) -> DemoCorrections:
             for _ in range(2))
     with h5py.File(path, "r") as f:
         states = np.asarray(f["data"][name]["states"], np.float64)
-    return correct_demo(envs[0], envs[1], policy, demo, states, cfg, policy.chunk_size)
+    return correct_demo(envs[0], envs[1], policy, demo, states, cfg, policy.chunk_size,
+                        gain=gain)
 
 
 def write(out: h5py.File, corrections: DemoCorrections) -> None:
@@ -202,6 +213,8 @@ def run_file(cfg: CorrectionsConfig, source: pathlib.Path, policy_path: str,
     """Corrections for one demo file; demos already in the output are kept (resume)."""
     with h5py.File(source, "r") as f:
         names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[-1]))
+    # `sparc record --gain` keeps the expert's gain with the file's env_args.
+    gain = float(read_env_args(source).get("expert_gain", 1.0))
     if cfg.max_demos:
         names = names[:cfg.max_demos]
     path = output_path(cfg, source)
@@ -219,7 +232,7 @@ def run_file(cfg: CorrectionsConfig, source: pathlib.Path, policy_path: str,
         ctx = multiprocessing.get_context("spawn")  # torch and MuJoCo do not survive fork
         with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker,
                                  initargs=(policy_path,)) as pool:
-            futures = [pool.submit(_worker, str(source), n, cfg) for n in todo]
+            futures = [pool.submit(_worker, str(source), n, cfg, gain) for n in todo]
             bar = tqdm(as_completed(futures), total=len(names), initial=len(names) - len(todo),
                        desc=f"corrections {source.name}", unit="demo", file=sys.stderr)
             for fut in bar:
@@ -243,10 +256,9 @@ def run(args: argparse.Namespace) -> int:
     if cfg.execute + cfg.max_delay > policy.chunk_size:
         raise ConfigError(f"--execute {cfg.execute} + --max-delay {cfg.max_delay} exceeds the "
                           f"policy's chunk of {policy.chunk_size}")
-    for pattern in cfg.data:
-        for source in [pathlib.Path(m) for m in sorted(glob.glob(pattern)) or [pattern]]:
-            if not source.exists():
-                raise ConfigError(f"no demonstration file {source}")
-            path = run_file(cfg, source, policy_path, policy.weights_hash, policy.chunk_size)
-            print(f"{source} -> {path}")
+    for source in expand_patterns(cfg.data):
+        if not source.exists():
+            raise ConfigError(f"no demonstration file {source}")
+        path = run_file(cfg, source, policy_path, policy.weights_hash, policy.chunk_size)
+        print(f"{source} -> {path}")
     return 0

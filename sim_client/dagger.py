@@ -79,16 +79,10 @@ def rollout(env, branch, policy, seed: int, delay: int, execute: int) -> Rollout
         # One seed per episode: every observation's re-plan draws the same hover heights,
         # grasp offsets and speed, so neighbouring labels follow one plan, as a demo does.
         expert = Expert(env.task, seed)
-        snap = env.snapshot()
-        branch.restore(snap)
-        for action in prefix:
-            branch.step(action)
-        expert.resume(branch)
         frames.append(obs.images)
         states.append(obs.state)
-        labels.append(expert_rows(branch, branch.snapshot(), np.zeros((0, 7)), expert,
-                                  chunk - len(prefix)))
-        labels[-1] = np.concatenate([prefix, labels[-1]])
+        labels.append(expert_rows(branch, env.snapshot(), prefix, expert, chunk - len(prefix),
+                                  resume=True))
         delays.append(len(prefix))
         if committed is not None and len(committed):
             obs = dataclasses.replace(obs, committed=committed, previous=previous[execute:])

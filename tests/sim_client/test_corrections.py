@@ -15,20 +15,23 @@ from sim_client.envs import make_env  # noqa: E402
 from sim_client.experts import Expert  # noqa: E402
 from sparc_stream.cli import main  # noqa: E402
 from sparc_stream.config import ConfigError  # noqa: E402
-from sparc_stream.dataset import read_demos  # noqa: E402
+from sparc_stream.dataset import read_demos, read_env_args  # noqa: E402
 
 pytestmark = pytest.mark.sim
+
+GAIN = 0.5
 
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     out = tmp_path_factory.mktemp("demos") / "lift.hdf5"
+    # Not the default gain: the replay must take the recorded one from the file.
     assert main(["record", "--task", "lift", "--episodes", "1", "--out", str(out),
-                 "--seed-base", "1000"]) == 0
+                 "--seed-base", "1000", "--gain", str(GAIN)]) == 0
     (demo,) = read_demos(out)
     with h5py.File(out, "r") as f:
         states = np.asarray(f["data"][demo.name]["states"])
-    return demo, states
+    return demo, states, out
 
 
 @pytest.fixture(scope="module")
@@ -69,11 +72,13 @@ def test_a_copied_expert_keeps_its_own_phase_targets(envs):
 
 
 def test_corrections_label_with_the_experts_rows_from_where_the_prefix_leaves(recorded, envs):
-    demo, states = recorded
+    demo, states, path = recorded
     env, branch = envs
     policy = load_policy(DEFAULT_POLICY)
     cfg = CorrectionsConfig(data=["x"], max_delay=4, every=5)
-    c = correct_demo(env, branch, policy, demo, states, cfg, policy.chunk_size)
+    c = correct_demo(env, branch, policy, demo, states, cfg, policy.chunk_size,
+                     gain=read_env_args(path)["expert_gain"])
+    assert read_env_args(path)["expert_gain"] == GAIN
     np.testing.assert_array_equal(c.step, np.arange(0, len(demo), 5))
     assert c.actions.shape == (len(c.step), policy.chunk_size, 7)
     assert 1 <= c.delay.min() and c.delay.max() <= 4
@@ -84,7 +89,7 @@ def test_corrections_label_with_the_experts_rows_from_where_the_prefix_leaves(re
     i = int(np.argmax(c.step >= 10))
     step, d = int(c.step[i]), int(c.delay[i])
     env.reset(int(demo.seed))
-    expert = Expert("lift", int(demo.seed))
+    expert = Expert("lift", int(demo.seed), GAIN)
     expert.reset(env)
     for _ in range(step):
         env.step(expert.act(env))
@@ -97,12 +102,12 @@ def test_corrections_label_with_the_experts_rows_from_where_the_prefix_leaves(re
 
 
 def test_a_replay_that_leaves_the_recording_is_refused(recorded, envs):
-    demo, states = recorded
+    demo, states, _ = recorded
     bent = states.copy()
     bent[12, 1] += 0.01
     with pytest.raises(ConfigError, match="left the recorded trajectory at step 12"):
         correct_demo(*envs, load_policy(DEFAULT_POLICY), demo, bent,
-                     CorrectionsConfig(data=["x"], every=50), 16)
+                     CorrectionsConfig(data=["x"], every=50), 16, gain=GAIN)
 
 
 def test_a_resumed_expert_picks_up_where_the_robot_is(envs):
