@@ -253,7 +253,6 @@ class _FromHere:
         return goal
 
 
-
 def _table_z(env: SimEnv) -> float:
     return float(env.env.model.mujoco_arena.table_offset[2])
 

@@ -46,9 +46,10 @@ def _cameras() -> Any:
 
 def _batch_cameras() -> Any:
     # Measured with `sparc demo` on the 2-core CPU machine (results/batching): batched, the
-    # encode and decode stages cost the same, and end to end it was 29 ms slower (p50 206
-    # against 177 ms), since a batch waits for every camera where one camera at a time lets
-    # the server decode the first while the edge encodes the next.
+    # encode and decode stages cost the same, and end to end it was 38 ms slower (p50 225
+    # against 187 ms, one run right after the other), since a batch waits for every camera
+    # where one camera at a time lets the server decode the first while the edge encodes
+    # the next.
     return _opt(False, "run a learned codec's transforms once per observation over all its "
                 "cameras instead of once per camera (bytes unchanged; on a CPU host it only "
                 "delays the first camera)")
