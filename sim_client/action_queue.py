@@ -9,15 +9,23 @@ since its observation: their rows are dropped, and where an action is already
 queued for a step the two are aggregated. Steps the robot stalled through do not
 count (holding its pose, it is still where the chunk starts), which is also how
 `sparc eval --delay` replays a delay: the first chunk of an episode, waited for
-standing still, is executed from row 0.
+standing still, is executed from row 0. With ``reanchor`` the rest of an arriving
+chunk is first shifted by :func:`reanchor` for the actions executed since its
+observation.
 """
 
 from __future__ import annotations
 
 import threading
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
+
+from sparc_stream.types import ACTION_DIM
+from sparc_stream.wire import MAX_CHUNK
+
+POSE_DIMS = ACTION_DIM - 1  # OSC_POSE position and rotation increments; the last is the gripper
 
 # old, new -> executed action (LeRobot's aggregate functions)
 AGGREGATE: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
@@ -35,11 +43,40 @@ def _chunk(actions) -> np.ndarray:
     return actions
 
 
+def reanchor(actions: np.ndarray, executed: np.ndarray) -> np.ndarray:
+    """``actions``, a chunk answering an observation, for a robot that has executed
+    ``executed`` (n, dims) since: rows from n on, shifted by the pose the plan's first n
+    rows would have moved that the executed ones did not.
+
+    OSC_POSE actions are pose increments, and a chunk row is planned as if every row
+    before it had been executed. A policy learned from a deadbeat expert puts its
+    correction of an error it sees into the first rows; a robot behind a delay executes
+    the previous chunk's rows instead, whose plan thought that error already gone, so
+    the correction is never made. Carrying the difference of the two sums (position and
+    rotation, not the gripper) into the rows that are executed restores it. Each row stays
+    in the [-1, 1] action range; what one row cannot take goes on to the next.
+
+    Shipped policy, Stack, 30 seeds from 42, replayed delay of 4 control steps
+    (`sparc eval --delay 4`): 2/30 without, 22/30 with, against 25/30 in lockstep.
+    """
+    actions = np.array(actions, dtype=np.float32)
+    n = len(executed)
+    if n == 0 or n >= len(actions):
+        return actions
+    executed = np.asarray(executed, dtype=np.float32)
+    offset = actions[:n, :POSE_DIMS].sum(0) - executed[:, :POSE_DIMS].sum(0)
+    for row in actions[n:]:
+        wanted = row[:POSE_DIMS] + offset
+        row[:POSE_DIMS] = np.clip(wanted, -1.0, 1.0)
+        offset = wanted - row[:POSE_DIMS]
+    return actions
+
+
 class ActionQueue:
     """Thread-safe: the receiver thread calls :meth:`add_chunk`, the control loop the rest."""
 
     def __init__(self, chunk_size: int, chunk_size_threshold: float = 0.5,
-                 aggregation: str = "weighted_average"):
+                 aggregation: str = "weighted_average", reanchor: bool = False):
         if aggregation not in AGGREGATE:
             raise ValueError(f"aggregation {aggregation!r} is not one of {sorted(AGGREGATE)}")
         if not 0.0 <= chunk_size_threshold <= 1.0:
@@ -51,6 +88,9 @@ class ActionQueue:
         self._aggregate = AGGREGATE[aggregation]
         self._actions: dict[int, np.ndarray] = {}
         self._lock = threading.Lock()
+        self.reanchor = reanchor
+        # executed actions, newest last: as many as a chunk of the wire can outlast
+        self._executed: deque[np.ndarray] = deque(maxlen=MAX_CHUNK)
         self.next_step = 0  # the step the robot executes next
         self.stalls = 0  # control steps with no action queued
         self.dropped = 0  # received actions for steps already executed
@@ -75,6 +115,12 @@ class ActionQueue:
             raise ValueError(f"executed_since must be >= 0, got {executed_since}")
         actions = _chunk(actions)
         with self._lock:
+            if self.reanchor and 0 < executed_since < len(actions):
+                if executed_since > len(self._executed):
+                    raise ValueError(f"{executed_since} actions executed since the "
+                                     f"observation, but the queue executed "
+                                     f"{len(self._executed)} since its reset")
+                actions = reanchor(actions, list(self._executed)[-executed_since:])
             return self._add(self.next_step - executed_since, actions)
 
     def _add(self, first_step: int, actions: np.ndarray) -> int:
@@ -100,6 +146,8 @@ class ActionQueue:
             self.next_step += 1
             if action is None:
                 self.stalls += 1
+            else:
+                self._executed.append(action)
             return action
 
     def needs_observation(self, min_actions: int = 0) -> bool:
@@ -124,4 +172,5 @@ class ActionQueue:
     def reset(self) -> None:
         with self._lock:
             self._actions.clear()
+            self._executed.clear()
             self.next_step = 0

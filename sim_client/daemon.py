@@ -254,7 +254,8 @@ class SimClient:
         self.chunk_size = self.chunk_size or chunk_size
         if self.chunk_size is None:
             return None
-        return ActionQueue(self.chunk_size, self.cfg.chunk_size_threshold, self.cfg.aggregation)
+        return ActionQueue(self.chunk_size, self.cfg.chunk_size_threshold, self.cfg.aggregation,
+                           reanchor=self.cfg.reanchor)
 
     def _committed(self, queue: ActionQueue | None) -> np.ndarray | None:
         """The queued actions the robot executes before an answer can arrive, as many as

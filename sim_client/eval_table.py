@@ -7,7 +7,9 @@ the default 8): success k/n with its Wilson 95 %
 interval. The method says how the delay was handled: ``lockstep`` (no delay),
 ``naive`` (the chunk used as it comes), ``trained`` (training-time real-time
 chunking: the committed actions conditioned on) or ``rtc`` (inference-time
-guidance). Every figure comes from the reports; the table says which file.
+guidance), each ``re-anchored`` when the robot shifted the chunks for its committed
+actions (`sparc eval --reanchor`; reports without the key predate it). Every
+figure comes from the reports; the table says which file.
 """
 
 from __future__ import annotations
@@ -22,8 +24,10 @@ def method(report: dict) -> str:
     if not report.get("delay"):
         return "lockstep"
     if report.get("guidance") == "rtc":
-        return "rtc"
-    return "trained" if report.get("committed_passed") else "naive"
+        base = "rtc"
+    else:
+        base = "trained" if report.get("committed_passed") else "naive"
+    return f"{base} re-anchored" if report.get("reanchor") else base
 
 
 def column(report: dict) -> tuple[int, str, str, int]:

@@ -30,6 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from server import DEFAULT_POLICY  # torch-free: the path only
+from sim_client.action_queue import reanchor as reanchor_chunk
 from sparc_stream.config import ConfigError
 from sparc_stream.types import Observation
 
@@ -141,14 +142,16 @@ class Episode:
 
 def run_episode(env, policy, seed: int, execute: int, max_steps: int,
                 streams: CodecStreams | None = None, delay: int = 0,
-                pass_committed: bool = False) -> Episode:
+                pass_committed: bool = False, reanchor: bool = False) -> Episode:
     """Observe -> infer -> execute ``execute`` actions, until success or ``max_steps``.
 
     ``delay`` d replays asynchronous chunking without a network: a chunk answers the
     observation of step s but reaches the robot at step s + d, so the robot meanwhile
     executes d more actions of the previous chunk (its committed prefix) and takes the
     new one from index d on, as the action queue's executed-step drop does. With
-    ``pass_committed`` the observation carries that prefix for a delay-aware policy.
+    ``pass_committed`` the observation carries that prefix for a delay-aware policy;
+    with ``reanchor`` the new chunk is shifted for it as the robot's queue does
+    (:func:`sim_client.action_queue.reanchor`).
     The episode's first chunk is awaited (the robot stands still), as on the robot.
     """
     env.reset(seed)
@@ -165,10 +168,13 @@ def run_episode(env, policy, seed: int, execute: int, max_steps: int,
             obs = dataclasses.replace(obs, committed=committed, previous=previous[execute:])
         chunk = policy.infer(obs)
         infer_ms.append(chunk.timings.get("infer_ms", 0.0))
+        actions = chunk.actions
         if committed is None:
-            queue = list(chunk.actions[:execute])
+            queue = list(actions[:execute])
         else:
-            queue = [*committed, *chunk.actions[delay:execute]]
+            if reanchor:
+                actions = reanchor_chunk(actions, committed)
+            queue = [*committed, *actions[delay:execute]]
         for action in queue:
             env.step(action)
             steps += 1
@@ -176,7 +182,7 @@ def run_episode(env, policy, seed: int, execute: int, max_steps: int,
                 return Episode(seed, True, steps, len(infer_ms), float(np.mean(infer_ms)))
             if steps >= max_steps:
                 break
-        previous = chunk.actions
+        previous = actions
     return Episode(seed, False, steps, len(infer_ms), float(np.mean(infer_ms)))
 
 
@@ -195,7 +201,8 @@ def _init_worker(policy_path: str, threads: int, codec: str | None,
 
 
 def _worker_episode(task: str, seed: int, execute: int, max_steps: int | None, delay: int,
-                    pass_committed: bool) -> tuple[Episode, list[float], list[int]]:
+                    pass_committed: bool,
+                    reanchor: bool) -> tuple[Episode, list[float], list[int]]:
     from sim_client.envs import make_env
 
     policy, streams = _WORKER["policy"], _WORKER["streams"]
@@ -205,7 +212,7 @@ def _worker_episode(task: str, seed: int, execute: int, max_steps: int | None, d
     if streams is not None:
         streams.reset_counters()
     ep = run_episode(env, policy, seed, execute, max_steps or env.horizon, streams,
-                     delay=delay, pass_committed=pass_committed)
+                     delay=delay, pass_committed=pass_committed, reanchor=reanchor)
     return ep, (streams.bits if streams else []), (streams.payload_bytes if streams else [])
 
 
@@ -235,7 +242,8 @@ def _parallel_episodes(task: str, cfg: argparse.Namespace,
                              initargs=(str(cfg.policy), cfg.threads, codec, options,
                                        cfg.guidance)) as pool:
         futures = {pool.submit(_worker_episode, task, cfg.seed + i, cfg.execute,
-                               cfg.max_steps, cfg.delay, cfg.pass_committed): i
+                               cfg.max_steps, cfg.delay, cfg.pass_committed,
+                               cfg.reanchor): i
                    for i in range(cfg.episodes)}
         bar = tqdm(as_completed(futures), total=len(futures), desc=f"eval {task}", unit="ep",
                    file=sys.stderr)
@@ -267,7 +275,8 @@ def evaluate_task(task: str, policy, cfg: argparse.Namespace,
             bar = tqdm(range(cfg.episodes), desc=f"eval {task}", unit="ep", file=sys.stderr)
             for i in bar:
                 ep = run_episode(env, policy, cfg.seed + i, cfg.execute, max_steps, streams,
-                                 delay=cfg.delay, pass_committed=cfg.pass_committed)
+                                 delay=cfg.delay, pass_committed=cfg.pass_committed,
+                                 reanchor=cfg.reanchor)
                 episodes.append(ep)
                 bar.set_postfix(success=f"{sum(e.success for e in episodes)}/{len(episodes)}")
         finally:
@@ -326,6 +335,11 @@ def add_protocol_arguments(parser: argparse.ArgumentParser, episodes: int = 50,
     parser.add_argument("--committed", choices=("auto", "pass", "drop"), default="auto",
                         help="with --delay, give the policy the actions the robot is committed "
                              "to (auto: when the policy was trained for the delay)")
+    parser.add_argument("--reanchor", action=argparse.BooleanOptionalAction, default=True,
+                        help="with --delay, shift each chunk by the pose its skipped rows "
+                             "would have moved and the committed actions did not, as the "
+                             "real-time robot does (files made before this option existed "
+                             "are --no-reanchor)")
     parser.add_argument("--guidance", choices=("none", "rtc"), default="none",
                         help="with --delay: rtc steers a policy trained without delays towards "
                              "its committed actions and previous chunk (inference-time RTC)")
@@ -392,7 +406,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         "seed": args.seed, "episodes_per_task": args.episodes, "execute": args.execute,
         "image_size": policy.image_size, "lockstep": args.delay == 0, "delay": args.delay,
         "committed_passed": args.pass_committed, "max_delay": getattr(policy, "max_delay", 0),
-        "guidance": args.guidance,
+        "guidance": args.guidance, "reanchor": args.reanchor,
         "wall_s": round(time.perf_counter() - t0, 1),
         "argv": [pathlib.Path(sys.argv[0]).name, *sys.argv[1:]],
         "tasks": results,

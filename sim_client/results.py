@@ -53,7 +53,7 @@ def report(cfg: SimConfig, client, metrics: Metrics, complete: bool, wall_s: flo
         "aggregation": cfg.aggregation, "control_freq": cfg.control_freq,
         "extra_latency_ms": cfg.extra_latency_ms, "extra_jitter_ms": cfg.extra_jitter_ms,
         "committed": cfg.committed, "max_in_flight": cfg.max_in_flight,
-        "hold_for_answer": cfg.hold_for_answer,
+        "hold_for_answer": cfg.hold_for_answer, "reanchor": cfg.reanchor,
         "delay_margin_steps": cfg.delay_margin_steps,
         "horizon": client.horizon, "complete": complete, "wall_s": round(wall_s, 2),
         "success_rate": sum(e["success"] for e in episodes) / n if n else None,

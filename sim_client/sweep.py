@@ -65,7 +65,8 @@ def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str,
             "policy_weights_hash": policy_hash, "seed": args.seed,
             "episodes": args.episodes, "execute": args.execute, "delay": args.delay,
             "committed": args.committed, "guidance": args.guidance,
-            "max_steps": args.max_steps}
+            "max_steps": args.max_steps,
+            **({"reanchor": args.reanchor} if args.delay else {})}
 
 
 QUICK_CODECS = ("none", "jpeg:quality=20", "h264:crf=46", "sparc:weights=perceptual-temporal-q1")

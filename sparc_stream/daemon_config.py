@@ -271,6 +271,10 @@ class SimConfig:
                           "the last answers, plus --delay-margin-steps), up to what the "
                           "server's policy conditions on (auto), or never (off)",
                           choices=("auto", "off"))
+    reanchor: bool = _opt(True, "real time: shift the rest of each arriving chunk by the pose "
+                          "its first rows would have moved and the actions executed since "
+                          "its observation did not, so the correction the policy planned "
+                          "first is still made (sim_client.action_queue.reanchor)")
     delay_margin_steps: int = _opt(1, "real time: control steps added to the measured round "
                                    "trip, for the committed prefix and for when to ask")
     hold_for_answer: bool = _opt(False, "real time: execute chunk * (1 - threshold) actions "

@@ -100,6 +100,11 @@ def add_realtime_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--control-freq", type=float, default=20.0,
                    help="realtime: control steps per wall-clock second; below the env's 20 Hz "
                         "the sim runs in slow motion, for machines too slow to serve 20 Hz")
+    p.add_argument("--chunk-size-threshold", type=float,
+                   default=SimConfig().chunk_size_threshold,
+                   help="realtime: ask for the next chunk when the queue falls to this "
+                        "fraction of a chunk (or to the measured round trip plus a margin, "
+                        "if that is more); 1 asks as soon as the last answer came")
     p.add_argument("--aggregation", default=None, choices=AGGREGATIONS,
                    help="realtime: how overlapping chunks merge (default: the sim's, "
                         f"{SimConfig().aggregation})")
@@ -109,6 +114,11 @@ def add_realtime_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--guidance", choices=("none", "rtc"), default="none",
                    help="realtime: rtc steers a policy trained without delays towards the "
                         "committed actions the robot sends (inference-time RTC)")
+    p.add_argument("--reanchor", action=argparse.BooleanOptionalAction,
+                   default=SimConfig().reanchor,
+                   help="realtime: shift each arriving chunk by the pose its rows for the "
+                        "actions executed since its observation would have moved and those "
+                        "actions did not (the policy's first correction is still made)")
     p.add_argument("--hold-for-answer", action="store_true",
                    help="realtime: execute the rows lockstep executes, then hold the pose "
                         "until the next answer (a late answer costs time, not precision)")
@@ -210,11 +220,13 @@ def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib
                  *_zenoh(eps["edge"], links["edge"], zconf)],
         "sim": [*base, "sim", *common, "--task", args.task, *size, "--seeds", *seeds,
                 "--run-mode", args.run_mode, "--control-freq", str(args.control_freq),
+                "--chunk-size-threshold", str(args.chunk_size_threshold),
                 *(["--aggregation", args.aggregation] if args.aggregation else []),
                 "--extra-latency-ms", str(args.extra_latency_ms),
                 "--extra-jitter-ms", str(args.extra_jitter_ms), "--committed", args.committed,
                 "--max-in-flight", str(args.max_in_flight),
                 *(["--hold-for-answer"] if args.hold_for_answer else []),
+                *([] if args.reanchor else ["--no-reanchor"]),
                 "--results-json", str(workdir / "sim.json"),
                 "--startup-timeout-s", str(args.startup_timeout),
                 *(["--rerun", str(workdir / "sim.rrd")] if args.rerun else []),

@@ -52,6 +52,7 @@ from typing import Any
 
 from sparc_stream import demo, demo_report, netns
 from sparc_stream.config import ConfigError
+from sparc_stream.daemon_config import SimConfig
 from sparc_stream.procs import Child, ChildFailed, Group
 from sparc_stream.session import ZenohConfig, loopback
 
@@ -150,7 +151,11 @@ def cell_key(args, cell: Cell) -> dict[str, Any]:
             "shaper": args.shaper if cell.bandwidth_mbit is not None else "relay",
             # only when not the default: cells measured before the option stay valid
             **({"max_in_flight": args.max_in_flight} if args.max_in_flight != 1 else {}),
-            **({"guidance": args.guidance} if args.guidance != "none" else {})}
+            **({"guidance": args.guidance} if args.guidance != "none" else {}),
+            **({"chunk_size_threshold": args.chunk_size_threshold}
+               if args.chunk_size_threshold != SimConfig().chunk_size_threshold else {}),
+            # cells measured before re-anchoring existed ran without it: measured again
+            **({"reanchor": args.reanchor} if cell.run_mode == "realtime" else {})}
 
 
 def seeds(args) -> list[int]:
@@ -226,6 +231,7 @@ def daemon_namespace(args, run_mode: str, codec: str, weights: str) -> argparse.
         control_freq=args.control_freq, aggregation=args.aggregation, extra_latency_ms=0.0,
         extra_jitter_ms=0.0, committed=args.committed, max_in_flight=args.max_in_flight,
         guidance=args.guidance, hold_for_answer=False, batch_cameras=False,
+        reanchor=args.reanchor, chunk_size_threshold=args.chunk_size_threshold,
         codec=codec, codec_weights=weights,
         policy_path=args.policy_path, image_size=args.image_size, threads=args.threads,
         rerun=None, startup_timeout=args.startup_timeout, timeout=timeout,

@@ -165,3 +165,26 @@ def test_codec_streams_open_the_weights_they_are_given():
     assert streams.encoders["agentview"].model_id == load("hyperprior").model_id
     with pytest.raises(EvalError, match="no-such-model"):
         CodecStreams("hyperprior", {"weights": "no-such-model"}, ("agentview",))
+
+
+class _SmallChunks(_NumberedChunks):
+    """Answers call k with actions 0.1 k + 0.01 i in dim 0, within the action range."""
+
+    def infer(self, obs):
+        chunk = super().infer(obs)
+        chunk.actions[:, 0] = 0.1 * (self.calls - 1) + 0.01 * np.arange(16)
+        chunk.actions[:, 6] = 1.0
+        return chunk
+
+
+def test_a_reanchored_replay_shifts_each_chunk_for_its_committed_prefix():
+    from sim_client.evaluate import run_episode
+
+    env, policy = _StepCounter(), _SmallChunks()
+    run_episode(env, policy, seed=0, execute=4, max_steps=12, delay=2, pass_committed=True,
+                reanchor=True)
+    # chunk 1's rows 0, 1 (0.10 + 0.11) against the committed 0.04 + 0.05: +0.12 once, on
+    # row 2; chunk 2's rows 0, 1 (0.41) against chunk 1's rows 4, 5 (0.29): +0.12 on row 2
+    assert env.actions == pytest.approx([0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.24, 0.13,
+                                         0.14, 0.15, 0.34, 0.23])
+    assert policy.committed[2] == pytest.approx([0.14, 0.15])

@@ -76,3 +76,38 @@ def test_bad_arguments_are_refused():
         ActionQueue(4, chunk_size_threshold=2.0)
     with pytest.raises(ValueError, match="2-D"):
         ActionQueue(4).add_chunk(0, np.zeros(3))
+
+
+def test_reanchor_carries_the_pose_the_skipped_rows_would_have_moved():
+    from sim_client.action_queue import reanchor
+
+    actions = np.zeros((5, 7), np.float32)
+    actions[:2, 0] = 0.5  # the plan's first two rows move +x by 1.0 in all
+    actions[:, 6] = 1.0  # gripper
+    executed = np.zeros((2, 7), np.float32)
+    executed[:, 0] = 0.1  # the robot moved +x by 0.2 instead
+    executed[:, 2] = -0.3  # and -z by 0.6 the plan did not ask for
+    out = reanchor(actions, executed)
+    assert out[:2].tolist() == actions[:2].tolist()  # rows already executed: untouched
+    assert out[2:, 0].tolist() == pytest.approx([0.8, 0.0, 0.0])
+    assert out[2:, 2].tolist() == pytest.approx([0.6, 0.0, 0.0])
+    assert out[:, 6].tolist() == [1.0] * 5  # the gripper is not a pose increment
+    actions[:2, 1] = 1.0  # 2.0 to make up, more than one row may take: the rest goes on
+    assert reanchor(actions, executed)[2:, 1].tolist() == pytest.approx([1.0, 1.0, 0.0])
+    assert reanchor(actions, executed[:0]).tolist() == actions.tolist()
+    assert reanchor(actions, executed) is not actions
+
+
+def test_the_queue_reanchors_for_the_actions_it_executed_not_its_stalls():
+    old = np.zeros((4, 7), np.float32)
+    old[:, 0] = 0.1
+    new = np.zeros((4, 7), np.float32)
+    new[:, 0] = 0.3
+    for on, expected in [(True, [0.7, 0.3]), (False, [0.3, 0.3])]:
+        q = ActionQueue(chunk_size=4, aggregation="latest_only", reanchor=on)
+        q.pop()  # a stall: not an executed action
+        q.add_answer(old, executed_since=0)
+        q.pop(), q.pop()  # two of the old chunk's rows executed since the new observation
+        q.add_answer(new, executed_since=2)
+        # the new plan's rows 0, 1 (+0.6) were not executed, the old ones (+0.2) were
+        assert [float(q.pop()[0]) for _ in range(2)] == pytest.approx(expected)

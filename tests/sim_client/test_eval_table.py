@@ -24,3 +24,13 @@ def test_columns_by_delay_and_method(tmp_path):
     assert lines[0].startswith("| task | d=0 lockstep (abcdef01) | d=4 naive")
     assert lines[2] == "| lift | 9/10 [10–90] | 3/10 [10–90] | 6/10 [10–90] | 8/10 [10–90] |"
     assert lines[3].endswith("| b.json | a.json | d.json | c.json |")
+
+
+def test_reanchored_replays_get_their_own_column(tmp_path):
+    plain = json.loads(_report(tmp_path / "a.json", 4, False, "none", 3).read_text())
+    assert method({**plain, "reanchor": True}) == "naive re-anchored"
+    assert method({**plain, "reanchor": False}) == "naive"  # and files from before the key
+    assert method({**plain, "delay": 0, "reanchor": True}) == "lockstep"  # nothing to shift
+    path = tmp_path / "e.json"
+    path.write_text(json.dumps({**plain, "reanchor": True}))
+    assert "d=4 naive re-anchored (abcdef01)" in table([tmp_path / "a.json", path])

@@ -204,7 +204,8 @@ def test_realtime_without_a_server_stalls_holding_its_pose(env, tmp_path):
 @pytest.mark.sim
 def test_realtime_queue_drops_the_steps_a_late_chunk_missed(env, tmp_path):
     rc, report, executed, responder = run_sim(env, tmp_path, chunk=8, horizon=30, control_freq=20.0,
-                                      aggregation="latest_only", obs_timeout_s=5.0)
+                                      aggregation="latest_only", obs_timeout_s=5.0,
+                                      reanchor=False)  # rows as sent: their index shows
     assert rc == 0
     (ep,) = report["episodes"]
     assert ep["chunks"] >= 2 and ep["stalls"] < ep["steps"] == 30
@@ -218,6 +219,28 @@ def test_realtime_queue_drops_the_steps_a_late_chunk_missed(env, tmp_path):
     assert len(played) == ep["steps"] - ep["stalls"]
     assert all(0 <= round(float(a[0]) * 100) < 8 for a in played)
     assert round(float(played[0][0]) * 100) == 0  # the first chunk from its first row
+
+
+@pytest.mark.sim
+def test_realtime_reanchors_a_chunk_for_the_actions_executed_since_its_observation(env,
+                                                                                   tmp_path):
+    """Every chunk is rows i / 100 (x) and 0.5 (y). A chunk answering an observation that n
+    actions of the previous chunk have followed starts at its row n, shifted in x by its
+    rows 0..n-1 less the n actions executed; y, equal in both, is not shifted."""
+    rc, report, executed, _ = run_sim(env, tmp_path, chunk=8, horizon=40, control_freq=20.0,
+                                      aggregation="latest_only", obs_timeout_s=5.0)
+    assert rc == 0 and report["reanchor"] is True
+    checked = 0
+    for r in report["observations"]:
+        n, arrived = r["executed_since"], r["step"] + r["late_steps"]  # its first step
+        if not 0 < n < 8 or arrived >= len(executed):
+            continue
+        before = [float(a[0]) for a in executed[:arrived] if a[1] == 0.5][-n:]  # not stalls
+        expected = n / 100 + (sum(range(n)) / 100 - sum(before))
+        assert float(executed[arrived][0]) == pytest.approx(expected, abs=1e-6)
+        assert executed[arrived][1] == 0.5
+        checked += 1
+    assert checked >= 2
 
 
 @pytest.mark.sim
