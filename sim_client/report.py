@@ -69,7 +69,7 @@ class NotMeasured(ReportDataError):
 class Figure:
     """One value in a table: read at ``path`` of ``source`` (``path`` empty: the file's own
     name), or computed by ``op`` from ``inputs``. Shown as ``value * scale`` in ``fmt``;
-    a string (a codec spec, a model id) as it is."""
+    a string (a codec spec, a model id) as it is, a flag as yes or no."""
 
     value: Any
     fmt: str = ""
@@ -83,6 +83,8 @@ class Figure:
     def text(self) -> str:
         if isinstance(self.value, str):
             return self.value
+        if isinstance(self.value, bool):
+            return "yes" if self.value else "no"
         return format(self.value * self.scale if self.scale != 1 else self.value, self.fmt)
 
 
@@ -170,9 +172,9 @@ class Source:
     def fig(self, *path, fmt: str = "", scale: float = 1) -> Figure:
         value = self.get(*path)
         numeric = isinstance(value, int | float) and not isinstance(value, bool)
-        if not (numeric or isinstance(value, str)) or (fmt and not numeric):
+        if not (numeric or isinstance(value, str | bool)) or (fmt and not numeric):
             raise ReportDataError(f"{self.shown}: {_path_text(path)} = {value!r} is not "
-                                  f"{'a number' if fmt else 'a number or a name'}")
+                                  f"{'a number' if fmt else 'a number, a name or a flag'}")
         return Figure(value, fmt, scale, self.rel, tuple(path))
 
     def opt(self, *path, fmt: str = "", scale: float = 1) -> Figure | None:

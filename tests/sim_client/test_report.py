@@ -47,6 +47,8 @@ def traced(root: pathlib.Path, fig: Figure):
         expected = data if fig.path else expected
     if isinstance(expected, str):
         assert fig.value == expected, (fig, expected)
+    elif isinstance(expected, bool):  # a flag: shown as yes or no
+        assert fig.value is expected and fig.text == ("yes" if expected else "no"), fig
     else:
         assert fig.value == pytest.approx(expected, rel=1e-12), (fig, expected)
         shown = expected * fig.scale if fig.scale != 1 else expected
