@@ -57,7 +57,9 @@ def reanchor(actions: np.ndarray, executed: np.ndarray) -> np.ndarray:
     in the [-1, 1] action range; what one row cannot take goes on to the next.
 
     Shipped policy, Stack, 30 seeds from 42, replayed delay of 4 control steps
-    (`sparc eval --delay 4`): 2/30 without, 22/30 with, against 25/30 in lockstep.
+    (`sparc eval --delay 4`): 2/30 without, 24/30 with, against 25/30 in lockstep
+    (results/rtc/reanchor_stack_d4.json); in real time at this machine's own latency
+    3/30 without, 23/30 with (results/realtime/stack_extra0_reanchor.json).
     """
     actions = np.array(actions, dtype=np.float32)
     n = len(executed)
