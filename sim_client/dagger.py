@@ -28,6 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sim_client.corrections import expert_rows
+from sim_client.evaluate import delayed_rows
 from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_from_args
 
 log = logging.getLogger(__name__)
@@ -86,9 +87,8 @@ def rollout(env, branch, policy, seed: int, delay: int, execute: int) -> Rollout
         delays.append(len(prefix))
         if committed is not None and len(committed):
             obs = dataclasses.replace(obs, committed=committed, previous=previous[execute:])
-        actions = policy.infer(obs).actions
-        queue = actions[:execute] if committed is None else [*committed,
-                                                             *actions[delay:execute]]
+        # The naive robot, as the rounds so far were collected (no re-anchoring).
+        actions, queue = delayed_rows(policy.infer(obs).actions, committed, delay, execute)
         for action in queue:
             env.step(action)
             steps += 1

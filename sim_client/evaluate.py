@@ -140,6 +140,19 @@ class Episode:
     infer_ms: float  # mean per inference
 
 
+def delayed_rows(actions: np.ndarray, committed: np.ndarray | None, delay: int,
+                 execute: int, reanchor: bool = False) -> tuple[np.ndarray, list]:
+    """A replayed robot's use of a chunk answering an observation taken ``delay`` steps
+    before it arrives: the chunk as kept (shifted for ``committed`` with ``reanchor``,
+    :func:`sim_client.action_queue.reanchor`) and the rows executed before the next
+    observation, the committed ones first (None: the episode's first chunk, awaited)."""
+    if committed is None:
+        return actions, list(actions[:execute])
+    if reanchor:
+        actions = reanchor_chunk(actions, committed)
+    return actions, [*committed, *actions[delay:execute]]
+
+
 def run_episode(env, policy, seed: int, execute: int, max_steps: int,
                 streams: CodecStreams | None = None, delay: int = 0,
                 pass_committed: bool = False, reanchor: bool = False) -> Episode:
@@ -168,13 +181,7 @@ def run_episode(env, policy, seed: int, execute: int, max_steps: int,
             obs = dataclasses.replace(obs, committed=committed, previous=previous[execute:])
         chunk = policy.infer(obs)
         infer_ms.append(chunk.timings.get("infer_ms", 0.0))
-        actions = chunk.actions
-        if committed is None:
-            queue = list(actions[:execute])
-        else:
-            if reanchor:
-                actions = reanchor_chunk(actions, committed)
-            queue = [*committed, *actions[delay:execute]]
+        actions, queue = delayed_rows(chunk.actions, committed, delay, execute, reanchor)
         for action in queue:
             env.step(action)
             steps += 1
