@@ -16,6 +16,7 @@ observation.
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import deque
 from collections.abc import Callable
@@ -26,6 +27,7 @@ from sparc_stream.types import ACTION_DIM
 from sparc_stream.wire import MAX_CHUNK
 
 POSE_DIMS = ACTION_DIM - 1  # OSC_POSE position and rotation increments; the last is the gripper
+GRIPPER_OPEN = -1.0  # robosuite's Panda gripper: -1 open, +1 closed
 
 # old, new -> executed action (LeRobot's aggregate functions)
 AGGREGATE: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
@@ -72,6 +74,83 @@ def reanchor(actions: np.ndarray, executed: np.ndarray) -> np.ndarray:
         row[:POSE_DIMS] = np.clip(wanted, -1.0, 1.0)
         offset = wanted - row[:POSE_DIMS]
     return actions
+
+
+def stretch(actions: np.ndarray, factor: float) -> np.ndarray:
+    """``actions``, a chunk planned one row per control step, executed ``factor`` times
+    slower: round(len * factor) rows that move the same pose along the same path (the
+    cumulative pose increments, interpolated linearly in time, differenced per control
+    step), each row's gripper command that of the planned row it falls in.
+
+    A robot whose answers arrive d control steps after their observation runs a feedback
+    loop d steps late; slowed by ``factor`` the plan sees a delay of d / factor of its own
+    steps. The scripted experts show the trade (results/experts_delay): at their deadbeat
+    gain 0/20 Stack episodes survive a delay of 8 steps, at gain 0.3 all 20 do.
+    """
+    actions = np.asarray(actions, dtype=np.float32)
+    if factor < 1.0:
+        raise ValueError(f"a chunk is stretched by a factor >= 1, got {factor}")
+    if factor == 1.0 or len(actions) == 0:
+        return actions.copy()
+    n = len(actions)
+    m = max(1, round(n * factor))
+    planned = np.arange(n + 1, dtype=np.float64)
+    path = np.concatenate([np.zeros((1, POSE_DIMS)),
+                           np.cumsum(actions[:, :POSE_DIMS], axis=0, dtype=np.float64)])
+    at = np.arange(m + 1, dtype=np.float64) * (n / m)
+    moved = np.stack([np.interp(at, planned, path[:, k]) for k in range(POSE_DIMS)], axis=1)
+    out = np.empty((m, actions.shape[1]), np.float32)
+    out[:, :POSE_DIMS] = np.diff(moved, axis=0)
+    rows = np.minimum(((np.arange(m) + 0.5) * (n / m)).astype(int), n - 1)
+    out[:, POSE_DIMS:] = actions[rows, POSE_DIMS:]
+    return out
+
+
+def hold(gripper: float) -> np.ndarray:
+    """The action of a stall: the arm holds its pose, the gripper keeps its last command
+    (a zero gripper action would half-open it and drop the cube)."""
+    action = np.zeros(ACTION_DIM, np.float32)
+    action[-1] = gripper
+    return action
+
+
+# More in flight load the host in proportion. Uncapped, a 2-core host running sim, edge
+# and server at 400 ms extra latency fell behind, its round trips grew, and with them
+# the observations asked for: Stack episodes took 31 s of wall clock for 12.5 s of
+# control, with observations timing out (a stopped run, its log not kept). Capped, a
+# longer round trip spaces the observations wider instead.
+MAX_AUTO_IN_FLIGHT = 3
+
+
+def in_flight_for(delay_steps: int, chunk_size: int) -> int:
+    """The fewest observations in flight that keep the queue fed, up to
+    :data:`MAX_AUTO_IN_FLIGHT`: a chunk answering an observation ``delay_steps`` old has
+    chunk - delay rows left to play, so answers must come that often: one in flight up to
+    half a chunk of delay, then more.
+
+    Measured with the queue's step-clock replay (`sparc eval --queue`, shipped policy,
+    raw frames, 30 seeds from 42, results/queue): PickPlaceCan 26/30 with one at 9 steps,
+    28/30 with two; 15/30 with one at 12 steps, 20/30 with three."""
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be positive, got {chunk_size}")
+    left = max(1, chunk_size - delay_steps)
+    return min(MAX_AUTO_IN_FLIGHT, max(1, math.ceil(delay_steps / left)))
+
+
+def may_send(in_flight: int, executed_since_newest: int, delay_steps: int,
+             max_in_flight: int) -> bool:
+    """Whether a robot that wants an observation answered may send one now: with none in
+    flight, yes; with fewer than ``max_in_flight``, once it has executed a round trip
+    (``delay_steps``) / max_in_flight actions since the newest, so answers arrive evenly.
+    Stalled steps do not count: a robot standing still has nothing new to show. Spaced by
+    control steps instead, the second observation went out while the robot still waited
+    for its first chunk, and PickPlaceCan kept 15/30 at 200 ms extra latency with two in
+    flight (results/realtime/pickplacecan_extra200_reanchor_inflight2.json)."""
+    if in_flight == 0:
+        return True
+    if in_flight >= max_in_flight:
+        return False
+    return executed_since_newest >= max(1, math.ceil(delay_steps / max_in_flight))
 
 
 class ActionQueue:

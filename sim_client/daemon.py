@@ -11,7 +11,8 @@ executed since the observation (stalled steps do not count).
 * **realtime**: the wall clock runs at ``control_freq``, one action per tick.
   A new observation is asked for when the queue falls to the threshold and
   none is in flight (or the one in flight is older than ``obs_timeout_s``); with
-  ``max_in_flight`` N > 1, also while fewer than N are, every round trip / N steps.
+  ``max_in_flight`` N > 1, also while fewer than N are, every round trip / N executed
+  actions (0: as many as the measured round trip needs).
   With ``hold_for_answer`` the robot runs lockstep's protocol on the wall clock:
   it executes the rows lockstep executes, then holds its pose until the answer to
   an observation taken there arrives.
@@ -35,7 +36,6 @@ answered observation and the telemetry go to a JSON file.
 from __future__ import annotations
 
 import logging
-import math
 import pathlib
 import signal
 import threading
@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim_client import results
-from sim_client.action_queue import ActionQueue
+from sim_client.action_queue import GRIPPER_OPEN, ActionQueue, hold, in_flight_for, may_send
 from sim_client.latency import DelayEstimate, ExtraLatency
 from sim_client.link import Answer, RobotLink, Sent, StartupTimeout
 from sim_client.results import EpisodeResult
@@ -55,13 +55,11 @@ from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_
 from sparc_stream.daemon_config import SimConfig
 from sparc_stream.session import SessionError, open_session
 from sparc_stream.telemetry import Metrics
-from sparc_stream.types import ACTION_DIM
 
 log = logging.getLogger(__name__)
 
 EXIT_INTERRUPTED = 130
 EXIT_NO_PEERS = 3
-GRIPPER_OPEN = -1.0  # robosuite's Panda gripper: -1 open, +1 closed
 
 
 @dataclass
@@ -199,15 +197,18 @@ class SimClient:
             del in_flight[seq]
 
     def _may_observe(self, in_flight: dict[int, _Pending], ep: EpisodeResult) -> bool:
-        """With none in flight, yes; with fewer than ``max_in_flight``, once the newest has
-        waited a round trip / max_in_flight control steps, so answers arrive evenly."""
-        if not in_flight:
-            return True
-        if len(in_flight) >= self.cfg.max_in_flight:
-            return False
-        newest = next(reversed(in_flight.values()))
-        spacing = max(1, math.ceil(self.delay.steps / self.cfg.max_in_flight))
-        return ep.steps - newest.step >= spacing
+        """:func:`~sim_client.action_queue.may_send` for the observations in flight."""
+        since = _executed(ep) - next(reversed(in_flight.values())).executed if in_flight else 0
+        return may_send(len(in_flight), since, self.delay.steps, self.max_in_flight())
+
+    def max_in_flight(self) -> int:
+        """``max_in_flight``, or with 0 what the measured round trip needs (one before the
+        first chunk tells the chunk size, and while holding for each answer)."""
+        if self.cfg.max_in_flight:
+            return self.cfg.max_in_flight
+        if self.cfg.hold_for_answer or self.chunk_size is None:
+            return 1
+        return in_flight_for(self.delay.steps, self.chunk_size)
 
     def _lockstep(self, ep: EpisodeResult) -> None:
         while not self.stop.is_set():
@@ -343,8 +344,7 @@ class SimClient:
             ep.stalls += 1
             ep.stalls_before_first_chunk += int(ep.chunks == 0)
             self.metrics.stall()
-            action = np.zeros(ACTION_DIM, np.float32)
-            action[-1] = self._gripper
+            action = hold(self._gripper)
         self._gripper = float(action[-1])
         with self.metrics.timer("step_ms"):
             self.env.step(action)

@@ -8,7 +8,9 @@ interval. The method says how the delay was handled: ``lockstep`` (no delay),
 ``naive`` (the chunk used as it comes), ``trained`` (training-time real-time
 chunking: the committed actions conditioned on) or ``rtc`` (inference-time
 guidance), each ``re-anchored`` when the robot shifted the chunks for its committed
-actions (`sparc eval --reanchor`; reports without the key predate it). Every
+actions (`sparc eval --reanchor`; reports without the key predate it), and
+``slowed xS`` when each chunk ran S times slower (`sparc eval --slowdown`), ``queued, N
+in flight`` for the real-time robot's queue on a step clock (`sparc eval --queue`). Every
 figure comes from the reports; the table says which file.
 """
 
@@ -21,13 +23,16 @@ from typing import Any
 
 
 def method(report: dict) -> str:
+    slowed = f" slowed x{report['slowdown']:g}" if report.get("slowdown", 1.0) != 1.0 else ""
+    if report.get("queue"):  # the real-time robot's queue on a step clock
+        slowed += f" queued, {report['max_in_flight'] or 'auto'} in flight"
     if not report.get("delay"):
-        return "lockstep"
+        return "lockstep" + slowed
     if report.get("guidance") == "rtc":
         base = "rtc"
     else:
         base = "trained" if report.get("committed_passed") else "naive"
-    return f"{base} re-anchored" if report.get("reanchor") else base
+    return (f"{base} re-anchored" if report.get("reanchor") else base) + slowed
 
 
 def column(report: dict) -> tuple[int, str, str, int]:

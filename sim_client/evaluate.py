@@ -30,6 +30,14 @@ import numpy as np
 from tqdm import tqdm
 
 from server import DEFAULT_POLICY  # torch-free: the path only
+from sim_client.action_queue import (
+    GRIPPER_OPEN,
+    ActionQueue,
+    hold,
+    in_flight_for,
+    may_send,
+    stretch,
+)
 from sim_client.action_queue import reanchor as reanchor_chunk
 from sparc_stream.config import ConfigError
 from sparc_stream.types import Observation
@@ -155,7 +163,8 @@ def delayed_rows(actions: np.ndarray, committed: np.ndarray | None, delay: int,
 
 def run_episode(env, policy, seed: int, execute: int, max_steps: int,
                 streams: CodecStreams | None = None, delay: int = 0,
-                pass_committed: bool = False, reanchor: bool = False) -> Episode:
+                pass_committed: bool = False, reanchor: bool = False,
+                slowdown: float = 1.0) -> Episode:
     """Observe -> infer -> execute ``execute`` actions, until success or ``max_steps``.
 
     ``delay`` d replays asynchronous chunking without a network: a chunk answers the
@@ -164,7 +173,9 @@ def run_episode(env, policy, seed: int, execute: int, max_steps: int,
     new one from index d on, as the action queue's executed-step drop does. With
     ``pass_committed`` the observation carries that prefix for a delay-aware policy;
     with ``reanchor`` the new chunk is shifted for it as the robot's queue does
-    (:func:`sim_client.action_queue.reanchor`).
+    (:func:`sim_client.action_queue.reanchor`). With ``slowdown`` each chunk is
+    executed that many times slower (:func:`sim_client.action_queue.stretch`), and
+    ``execute`` and ``delay`` count control steps of the stretched chunk.
     The episode's first chunk is awaited (the robot stands still), as on the robot.
     """
     env.reset(seed)
@@ -181,7 +192,8 @@ def run_episode(env, policy, seed: int, execute: int, max_steps: int,
             obs = dataclasses.replace(obs, committed=committed, previous=previous[execute:])
         chunk = policy.infer(obs)
         infer_ms.append(chunk.timings.get("infer_ms", 0.0))
-        actions, queue = delayed_rows(chunk.actions, committed, delay, execute, reanchor)
+        actions, queue = delayed_rows(stretch(chunk.actions, slowdown), committed, delay,
+                                      execute, reanchor)
         for action in queue:
             env.step(action)
             steps += 1
@@ -193,7 +205,70 @@ def run_episode(env, policy, seed: int, execute: int, max_steps: int,
     return Episode(seed, False, steps, len(infer_ms), float(np.mean(infer_ms)))
 
 
+def run_queued_episode(env, policy, seed: int, max_steps: int,
+                       streams: CodecStreams | None = None, delay: int = 0,
+                       max_in_flight: int = 0, reanchor: bool = True,
+                       threshold: float = 0.5, margin: int = 1) -> Episode:
+    """The real-time robot's loop on a step clock: its :class:`ActionQueue`, asking rule
+    (:meth:`ActionQueue.needs_observation` at the round trip plus ``margin``, up to
+    ``max_in_flight`` observations spaced by :func:`may_send`) and stalls, with every
+    answer arriving exactly ``delay`` control steps after its observation. What `sparc
+    demo --run-mode realtime` does, without the wall clock's jitter and load, and for
+    delays the receding-horizon replay of :func:`run_episode` cannot take (over half a
+    chunk, several observations in flight)."""
+    env.reset(seed)
+    if streams is not None:
+        streams.reset()
+    queue = ActionQueue(policy.chunk_size, threshold, "latest_only", reanchor=reanchor)
+    max_in_flight = max_in_flight or in_flight_for(delay, policy.chunk_size)
+    in_flight: list[tuple[int, int, np.ndarray]] = []  # (arrival step, executed then, chunk)
+    steps = executed = 0
+    infer_ms: list[float] = []
+    gripper = GRIPPER_OPEN
+
+    def arrive() -> None:  # the answers due by this step, before its action
+        for answer in [a for a in in_flight if a[0] <= steps]:
+            queue.add_answer(answer[2], executed - answer[1])
+            in_flight.remove(answer)
+
+    while steps < max_steps:
+        arrive()
+        since = executed - in_flight[-1][1] if in_flight else 0
+        if queue.needs_observation(delay + margin) and may_send(len(in_flight), since, delay,
+                                                                max_in_flight):
+            obs = env.observe(with_images=True)
+            chunk = policy.infer(streams.roundtrip(obs) if streams is not None else obs)
+            infer_ms.append(chunk.timings.get("infer_ms", 0.0))
+            in_flight.append((steps + delay, executed, chunk.actions))
+            arrive()  # delay 0: answered before the step, as in lockstep
+        action = queue.pop()
+        if action is None:
+            action = hold(gripper)
+        else:
+            executed += 1
+        gripper = float(action[-1])
+        env.step(action)
+        steps += 1
+        if env.success():
+            return Episode(seed, True, steps, len(infer_ms), float(np.mean(infer_ms)))
+    return Episode(seed, False, steps, len(infer_ms), float(np.mean(infer_ms)))
+
+
+def play_episode(env, policy, seed: int, cfg: argparse.Namespace, max_steps: int,
+                 streams: CodecStreams | None) -> Episode:
+    """One episode of the protocol ``cfg`` asks for (`sparc eval`'s options)."""
+    if cfg.queue:
+        return run_queued_episode(env, policy, seed, max_steps, streams, delay=cfg.delay,
+                                  max_in_flight=cfg.max_in_flight, reanchor=cfg.reanchor)
+    return run_episode(env, policy, seed, cfg.execute, max_steps, streams, delay=cfg.delay,
+                       pass_committed=cfg.pass_committed, reanchor=cfg.reanchor,
+                       slowdown=cfg.slowdown)
+
+
 _WORKER: dict[str, Any] = {}
+# what a worker needs of `sparc eval`'s options to play an episode
+PROTOCOL_KEYS = ("execute", "max_steps", "delay", "pass_committed", "reanchor", "slowdown",
+                 "queue", "max_in_flight")
 
 
 def _init_worker(policy_path: str, threads: int, codec: str | None,
@@ -207,9 +282,8 @@ def _init_worker(policy_path: str, threads: int, codec: str | None,
                    streams=CodecStreams(codec, options, policy.cameras) if codec else None)
 
 
-def _worker_episode(task: str, seed: int, execute: int, max_steps: int | None, delay: int,
-                    pass_committed: bool,
-                    reanchor: bool) -> tuple[Episode, list[float], list[int]]:
+def _worker_episode(task: str, seed: int, cfg: argparse.Namespace
+                    ) -> tuple[Episode, list[float], list[int]]:
     from sim_client.envs import make_env
 
     policy, streams = _WORKER["policy"], _WORKER["streams"]
@@ -218,8 +292,7 @@ def _worker_episode(task: str, seed: int, execute: int, max_steps: int | None, d
         env = _WORKER["envs"][task] = make_env(task, image_size=policy.image_size, seed=seed)
     if streams is not None:
         streams.reset_counters()
-    ep = run_episode(env, policy, seed, execute, max_steps or env.horizon, streams,
-                     delay=delay, pass_committed=pass_committed, reanchor=reanchor)
+    ep = play_episode(env, policy, seed, cfg, cfg.max_steps or env.horizon, streams)
     return ep, (streams.bits if streams else []), (streams.payload_bytes if streams else [])
 
 
@@ -248,9 +321,9 @@ def _parallel_episodes(task: str, cfg: argparse.Namespace,
     with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(str(cfg.policy), cfg.threads, codec, options,
                                        cfg.guidance)) as pool:
-        futures = {pool.submit(_worker_episode, task, cfg.seed + i, cfg.execute,
-                               cfg.max_steps, cfg.delay, cfg.pass_committed,
-                               cfg.reanchor): i
+        protocol = argparse.Namespace(**{k: v for k, v in vars(cfg).items()
+                                         if k in PROTOCOL_KEYS})
+        futures = {pool.submit(_worker_episode, task, cfg.seed + i, protocol): i
                    for i in range(cfg.episodes)}
         bar = tqdm(as_completed(futures), total=len(futures), desc=f"eval {task}", unit="ep",
                    file=sys.stderr)
@@ -281,9 +354,7 @@ def evaluate_task(task: str, policy, cfg: argparse.Namespace,
             max_steps = cfg.max_steps or env.horizon
             bar = tqdm(range(cfg.episodes), desc=f"eval {task}", unit="ep", file=sys.stderr)
             for i in bar:
-                ep = run_episode(env, policy, cfg.seed + i, cfg.execute, max_steps, streams,
-                                 delay=cfg.delay, pass_committed=cfg.pass_committed,
-                                 reanchor=cfg.reanchor)
+                ep = play_episode(env, policy, cfg.seed + i, cfg, max_steps, streams)
                 episodes.append(ep)
                 bar.set_postfix(success=f"{sum(e.success for e in episodes)}/{len(episodes)}")
         finally:
@@ -347,6 +418,16 @@ def add_protocol_arguments(parser: argparse.ArgumentParser, episodes: int = 50,
                              "would have moved and the committed actions did not, as the "
                              "real-time robot does (files made before this option existed "
                              "are --no-reanchor)")
+    parser.add_argument("--slowdown", type=float, default=1.0,
+                        help="execute each chunk this many times slower (its path stretched "
+                             "in time); --execute and --delay count the stretched rows")
+    parser.add_argument("--queue", action="store_true",
+                        help="with --delay: play the real-time robot's queue on a step clock "
+                             "(its asking rule, --max-in-flight, stalls) instead of executing "
+                             "--execute actions per chunk; --delay may then reach the chunk")
+    parser.add_argument("--max-in-flight", type=int, default=0,
+                        help="with --queue: observations awaiting their answer at once (0, as "
+                             "the robot: as many as the delay needs, one up to half a chunk)")
     parser.add_argument("--guidance", choices=("none", "rtc"), default="none",
                         help="with --delay: rtc steers a policy trained without delays towards "
                              "its committed actions and previous chunk (inference-time RTC)")
@@ -361,18 +442,40 @@ def check_protocol(args: argparse.Namespace, policy) -> None:
     the replayed committed actions go to the policy."""
     if args.episodes < 1 or args.execute < 1:
         raise EvalError("--episodes and --execute must be positive")
-    if args.execute > policy.chunk_size:
-        raise EvalError(f"--execute {args.execute} exceeds the chunk size {policy.chunk_size}")
-    if not 0 <= args.delay <= args.execute or args.execute + args.delay > policy.chunk_size:
+    if args.slowdown < 1.0:
+        raise EvalError(f"--slowdown must be >= 1, got {args.slowdown}")
+    if args.queue:
+        _check_queue(args, policy)
+        return
+    rows = max(1, round(policy.chunk_size * args.slowdown))  # a chunk as executed
+    if args.execute > rows:
+        raise EvalError(f"--execute {args.execute} exceeds the chunk size {rows}")
+    if not 0 <= args.delay <= args.execute or args.execute + args.delay > rows:
         raise EvalError(f"--delay {args.delay} must be in [0, --execute {args.execute}] and "
-                        f"leave execute + delay <= the chunk size {policy.chunk_size}")
+                        f"leave execute + delay <= the chunk size {rows}")
     # What the policy takes: its trained max_delay, or with RTC guidance a chunk less one.
     max_delay = getattr(policy, "max_committed", getattr(policy, "max_delay", 0))
     if args.committed == "pass" and args.delay > max_delay:
         raise EvalError(f"--committed pass: the policy conditions on at most {max_delay} "
                         f"committed actions, --delay is {args.delay}")
-    args.pass_committed = args.delay > 0 and (
+    if args.committed == "pass" and args.slowdown != 1.0:
+        raise EvalError("--committed pass: a policy conditions on actions of its own steps, "
+                        "not on a chunk stretched by --slowdown")
+    args.pass_committed = args.delay > 0 and args.slowdown == 1.0 and (
         args.committed == "pass" or (args.committed == "auto" and args.delay <= max_delay))
+
+
+def _check_queue(args: argparse.Namespace, policy) -> None:
+    """The options `--queue` takes: a delay the chunk outlasts, no stretch, no prefix."""
+    if args.max_in_flight < 0:
+        raise EvalError(f"--max-in-flight must be 0 (auto) or more, got {args.max_in_flight}")
+    if not 0 <= args.delay < policy.chunk_size:
+        raise EvalError(f"--queue: --delay {args.delay} must be in [0, the chunk size "
+                        f"{policy.chunk_size})")
+    if args.slowdown != 1.0 or args.committed == "pass" or args.guidance != "none":
+        raise EvalError("--queue plays the shipped robot's queue: no --slowdown, "
+                        "--committed pass or --guidance")
+    args.pass_committed = False
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -413,7 +516,8 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         "seed": args.seed, "episodes_per_task": args.episodes, "execute": args.execute,
         "image_size": policy.image_size, "lockstep": args.delay == 0, "delay": args.delay,
         "committed_passed": args.pass_committed, "max_delay": getattr(policy, "max_delay", 0),
-        "guidance": args.guidance, "reanchor": args.reanchor,
+        "guidance": args.guidance, "reanchor": args.reanchor, "slowdown": args.slowdown,
+        **({"queue": True, "max_in_flight": args.max_in_flight} if args.queue else {}),
         "wall_s": round(time.perf_counter() - t0, 1),
         "argv": [pathlib.Path(sys.argv[0]).name, *sys.argv[1:]],
         "tasks": results,

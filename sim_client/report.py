@@ -7,7 +7,7 @@ the raw-image row of the lockstep report of the same policy, ``eval_raw.json`` f
 and a plot per task; the bpp each codec family needs to reach 95 % of raw-image
 success, against SPARC's; the per-component codec latency (paper Table 2,
 ``bench_codec.json``); real time against lockstep (``demo_*.json``, and ``rtc/*.json``
-laid out as `sparc eval-table` lays them out); the offline rate-distortion
+and ``queue/*.json`` laid out as `sparc eval-table` lays them out); the offline rate-distortion
 (``eval_codec.json``, ``rd/*.json``, per task where a file has ``per_task``); the
 scripted experts. Under each table, the command line that made its JSON: the JSON's
 own ``argv``, else the command results/README.md gives for that file.
@@ -474,6 +474,9 @@ class Report:
         blocks += ["### Replayed delays (`sparc eval --delay`, as `sparc eval-table` lays "
                    "them out; success k/n [Wilson 95 %, in %])"]
         blocks += self.guarded(self.rtc_table)
+        blocks += ["### The real-time queue on a step clock (`sparc eval --delay D --queue`, "
+                   "each answer D steps late; success k/n [Wilson 95 %, in %])"]
+        blocks += self.guarded(lambda: self.rtc_table("queue/*.json"))
         return blocks
 
     def demo_table(self) -> list[str | Table]:
@@ -525,10 +528,11 @@ class Report:
                 (src.opt("summary", "latency_ms", "end-to-end", "p50", fmt=".0f"),),
                 (src.opt("summary", "stalls"),)]
 
-    def rtc_table(self) -> list[str | Table]:
-        rels = self.glob("rtc/*.json")
+    def rtc_table(self, pattern: str = "rtc/*.json") -> list[str | Table]:
+        """`sparc eval` reports matching ``pattern``, as `sparc eval-table` lays them out."""
+        rels = self.glob(pattern)
         if not rels:
-            raise NotMeasured(f"{self.shown}/rtc/*.json: none")
+            raise NotMeasured(f"{self.shown}/{pattern}: none")
         reports, notes = [], []
         for rel in rels:
             try:

@@ -66,7 +66,9 @@ def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str,
             "episodes": args.episodes, "execute": args.execute, "delay": args.delay,
             "committed": args.committed, "guidance": args.guidance,
             "max_steps": args.max_steps,
-            **({"reanchor": args.reanchor} if args.delay else {})}
+            **({"reanchor": args.reanchor} if args.delay else {}),
+            **({"slowdown": args.slowdown} if args.slowdown != 1.0 else {}),
+            **({"queue": True, "max_in_flight": args.max_in_flight} if args.queue else {})}
 
 
 QUICK_CODECS = ("none", "jpeg:quality=20", "h264:crf=46", "sparc:weights=perceptual-temporal-q1")

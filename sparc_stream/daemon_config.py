@@ -281,15 +281,17 @@ class SimConfig:
                                  "of each chunk, then hold the pose until the answer to an "
                                  "observation taken there arrives (lockstep's protocol on the "
                                  "wall clock: a late answer costs time, not precision)")
-    # Measured with the shipped policy on Lift at 400 ms extra (results/realtime): 30/30
-    # with one in flight (the robot stands still 45 % of the steps, waiting), 3/30 with
-    # three (it keeps moving on the last rows of chunks 12+ steps old). Only a policy
-    # that handles the delay gains from it.
-    max_in_flight: int = _opt(1, "real time: observations awaiting their answer at once; "
-                              "above 1 the robot asks again every round trip / N control "
-                              "steps, so a slow link does not run the queue dry (for a "
-                              "policy that handles the delay: a delay-blind one does better "
-                              "waiting)")
+    # Measured with the shipped policy (results/realtime): before the observations in
+    # flight were spaced by executed actions, Lift 30/30 at 400 ms extra with one in flight
+    # and 3/30 with three, PickPlaceCan 15/30 at 200 ms extra with two (22/30 with one).
+    # Spaced, as many as the round trip needs (0, the default) keep Stack 13/30 and
+    # PickPlaceCan 17/30 at 400 ms extra against 9/30 and 10/30 with one; up to half a
+    # chunk of round trip that is one, as before.
+    max_in_flight: int = _opt(0, "real time: observations awaiting their answer at once; "
+                              "above 1 the robot asks again every round trip / N executed "
+                              "actions, so a slow link does not run the queue dry; 0: as "
+                              "many as the measured round trip needs, one up to half a "
+                              "chunk (sim_client.action_queue.in_flight_for)")
     extra_latency_ms: float = _opt(0.0, "real time: hold every received chunk back this long "
                                    "(emulates a slow uplink on one machine)")
     extra_jitter_ms: float = _opt(0.0, "real time: plus a uniform random delay up to this")
@@ -323,11 +325,11 @@ class SimConfig:
                               "be >= 0")
         if self.horizon < 0:
             raise ConfigError(f"horizon={self.horizon} must be 0 (the task's) or positive")
-        if self.max_in_flight < 1:
-            raise ConfigError(f"max_in_flight={self.max_in_flight} must be at least 1")
-        if self.hold_for_answer and self.max_in_flight != 1:
+        if self.max_in_flight < 0:
+            raise ConfigError(f"max_in_flight={self.max_in_flight} must be 0 (auto) or more")
+        if self.hold_for_answer and self.max_in_flight > 1:
             raise ConfigError("hold_for_answer waits for one answer at a time: leave "
-                              "max_in_flight at 1")
+                              "max_in_flight at 1 (or 0)")
         if not 0.0 <= self.chunk_size_threshold <= 1.0:
             raise ConfigError(f"chunk_size_threshold={self.chunk_size_threshold} is not in 0..1")
         _choice("aggregation", self.aggregation, AGGREGATIONS)

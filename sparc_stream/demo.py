@@ -123,8 +123,8 @@ def add_realtime_arguments(p: argparse.ArgumentParser) -> None:
                    help="realtime: execute the rows lockstep executes, then hold the pose "
                         "until the next answer (a late answer costs time, not precision)")
     p.add_argument("--max-in-flight", type=int, default=SimConfig().max_in_flight,
-                   help="realtime: observations awaiting their answer at once (above 1 for "
-                        "a link slower than a chunk's worth of actions)")
+                   help="realtime: observations awaiting their answer at once (0: as many "
+                        "as the measured round trip needs, one up to half a chunk)")
 
 
 def add_daemon_arguments(p: argparse.ArgumentParser) -> None:

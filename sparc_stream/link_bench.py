@@ -150,7 +150,8 @@ def cell_key(args, cell: Cell) -> dict[str, Any]:
             "queue_ms": args.queue_ms, "down_mbit": args.down_mbit,
             "shaper": args.shaper if cell.bandwidth_mbit is not None else "relay",
             # only when not the default: cells measured before the option stay valid
-            **({"max_in_flight": args.max_in_flight} if args.max_in_flight != 1 else {}),
+            **({"max_in_flight": args.max_in_flight}
+               if cell.run_mode == "realtime" and args.max_in_flight != 1 else {}),
             **({"guidance": args.guidance} if args.guidance != "none" else {}),
             **({"chunk_size_threshold": args.chunk_size_threshold}
                if args.chunk_size_threshold != SimConfig().chunk_size_threshold else {}),

@@ -188,3 +188,92 @@ def test_a_reanchored_replay_shifts_each_chunk_for_its_committed_prefix():
     assert env.actions == pytest.approx([0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.24, 0.13,
                                          0.14, 0.15, 0.34, 0.23])
     assert policy.committed[2] == pytest.approx([0.14, 0.15])
+
+
+def test_a_slowed_replay_executes_each_chunk_stretched():
+    from sim_client.evaluate import run_episode
+
+    env, policy = _StepCounter(), _SmallChunks()
+    run_episode(env, policy, seed=0, execute=4, max_steps=8, slowdown=2.0)
+    # each planned row in two halves: 2 planned rows per 4 executed, then the next chunk
+    assert env.actions == pytest.approx([0, 0, 0.005, 0.005, 0.05, 0.05, 0.055, 0.055])
+
+
+def test_the_protocol_counts_execute_and_delay_in_stretched_rows():
+    from sim_client.evaluate import add_protocol_arguments, check_protocol
+
+    parser = argparse.ArgumentParser()
+    add_protocol_arguments(parser)
+    policy = _NumberedChunks()
+    args = parser.parse_args(["--execute", "16", "--delay", "12", "--slowdown", "2"])
+    check_protocol(args, policy)  # 28 rows of the 32 a stretched chunk has
+    assert args.pass_committed is False  # the policy's prefix is in its own steps
+    with pytest.raises(EvalError, match="chunk size 32"):
+        check_protocol(parser.parse_args(["--execute", "20", "--delay", "14",
+                                          "--slowdown", "2"]), policy)
+    with pytest.raises(EvalError, match="chunk size 16"):
+        check_protocol(parser.parse_args(["--execute", "16", "--delay", "12"]), policy)
+    with pytest.raises(EvalError, match="own steps"):
+        check_protocol(parser.parse_args(["--delay", "2", "--committed", "pass",
+                                          "--slowdown", "2"]), policy)
+    with pytest.raises(EvalError, match=">= 1"):
+        check_protocol(parser.parse_args(["--slowdown", "0.5"]), policy)
+
+
+class _AskedAt(_NumberedChunks):
+    """Also keeps how many steps the env had run at each call."""
+
+    def __init__(self, env):
+        super().__init__()
+        self.env, self.asked_at = env, []
+
+    def infer(self, obs):
+        self.asked_at.append(len(self.env.actions))
+        return super().infer(obs)
+
+
+def test_the_queued_replay_plays_the_real_time_robots_loop():
+    from sim_client.evaluate import run_queued_episode
+
+    env = _StepCounter()
+    policy = _AskedAt(env)
+    run_queued_episode(env, policy, seed=0, max_steps=20, delay=0, reanchor=False)
+    assert env.actions == [*range(8), *range(100, 108), 200, 201, 202, 203]  # lockstep's
+    env = _StepCounter()
+    policy = _AskedAt(env)
+    run_queued_episode(env, policy, seed=0, max_steps=24, delay=4, reanchor=False)
+    # 4 steps standing still for the first chunk, played from row 0; asked again with 8
+    # actions queued (the threshold), answered 4 actions later: from row 4 on
+    assert env.actions == [0.0] * 4 + [*range(12), *range(104, 112)]
+    assert policy.asked_at == [0, 12, 20]
+
+
+def test_the_queued_replay_spaces_observations_in_flight_by_executed_actions():
+    from sim_client.evaluate import run_queued_episode
+
+    env = _StepCounter()
+    policy = _AskedAt(env)
+    run_queued_episode(env, policy, seed=0, max_steps=40, delay=8, max_in_flight=2,
+                       reanchor=False)
+    # nothing new to show while standing still for the first chunk (steps 0-7): asked
+    # again with 9 queued (the round trip and a margin), then 4 executed actions (8 / 2)
+    # apart, each answer played from row 8 on until the next one's
+    assert policy.asked_at[:4] == [0, 15, 19, 23]
+    assert env.actions[:8] == [0.0] * 8
+    assert env.actions[8:31] == [*range(15), *range(108, 112), *range(208, 212)]
+
+
+def test_the_queued_replay_takes_delays_the_chunk_outlasts():
+    from sim_client.evaluate import add_protocol_arguments, check_protocol
+
+    parser = argparse.ArgumentParser()
+    add_protocol_arguments(parser)
+    policy = _NumberedChunks()
+    check_protocol(parser.parse_args(["--queue", "--delay", "12", "--max-in-flight", "3"]),
+                   policy)
+    with pytest.raises(EvalError, match="chunk size 16"):
+        check_protocol(parser.parse_args(["--queue", "--delay", "16"]), policy)
+    with pytest.raises(EvalError, match="0 .auto. or more"):
+        check_protocol(parser.parse_args(["--queue", "--max-in-flight", "-1"]), policy)
+    with pytest.raises(EvalError, match="no --slowdown"):
+        check_protocol(parser.parse_args(["--queue", "--guidance", "rtc"]), policy)

@@ -111,3 +111,43 @@ def test_the_queue_reanchors_for_the_actions_it_executed_not_its_stalls():
         q.add_answer(new, executed_since=2)
         # the new plan's rows 0, 1 (+0.6) were not executed, the old ones (+0.2) were
         assert [float(q.pop()[0]) for _ in range(2)] == pytest.approx(expected)
+
+
+def test_stretch_moves_the_same_path_more_slowly():
+    from sim_client.action_queue import stretch
+
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (16, 7)).astype(np.float32)
+    actions[:, 6] = np.where(np.arange(16) < 5, -1.0, 1.0)  # the gripper closes at row 5
+    twice = stretch(actions, 2.0)
+    assert twice.shape == (32, 7)
+    assert (twice[0::2, :6] + twice[1::2, :6]) == pytest.approx(actions[:, :6], abs=1e-6)
+    assert twice[0::2, 6].tolist() == twice[1::2, 6].tolist() == actions[:, 6].tolist()
+    uneven = stretch(actions, 1.5)  # 24 rows; the path at every third row is the plan's
+    assert uneven.shape == (24, 7)
+    assert np.cumsum(uneven[:, :6], 0)[2::3] == pytest.approx(
+        np.cumsum(actions[:, :6], 0)[1::2], abs=1e-5)
+    assert np.abs(uneven[:, :6]).max() <= np.abs(actions[:, :6]).max()
+    assert stretch(actions, 1.0).tolist() == actions.tolist()
+    with pytest.raises(ValueError, match=">= 1"):
+        stretch(actions, 0.5)
+
+
+def test_observations_in_flight_are_spaced_by_executed_actions():
+    from sim_client.action_queue import hold, may_send
+
+    assert may_send(0, 0, 12, 1)  # none in flight
+    assert not may_send(1, 50, 12, 1)  # one allowed
+    assert not may_send(1, 3, 12, 3) and may_send(1, 4, 12, 3)  # 12 / 3 actions apart
+    assert not may_send(3, 10, 12, 3)
+    assert not may_send(1, 0, 0, 2) and may_send(1, 1, 0, 2)  # at least one action
+    assert hold(1.0).tolist() == [0, 0, 0, 0, 0, 0, 1.0]
+
+
+def test_enough_observations_in_flight_to_keep_the_queue_fed():
+    from sim_client.action_queue import in_flight_for
+
+    # a chunk of 16 answering a 4-step-old observation has 12 rows left: one at a time
+    assert [in_flight_for(d, 16) for d in (0, 4, 8, 9, 12, 15, 20)] == [1, 1, 1, 2, 3, 3, 3]
+    with pytest.raises(ValueError, match="positive"):
+        in_flight_for(4, 0)

@@ -34,3 +34,17 @@ def test_reanchored_replays_get_their_own_column(tmp_path):
     path = tmp_path / "e.json"
     path.write_text(json.dumps({**plain, "reanchor": True}))
     assert "d=4 naive re-anchored (abcdef01)" in table([tmp_path / "a.json", path])
+
+
+def test_slowed_replays_say_so(tmp_path):
+    plain = json.loads(_report(tmp_path / "a.json", 4, False, "none", 3).read_text())
+    assert method({**plain, "reanchor": True, "slowdown": 2.0}) == "naive re-anchored slowed x2"
+    assert method({**plain, "delay": 0, "slowdown": 1.5}) == "lockstep slowed x1.5"
+    assert method({**plain, "slowdown": 1.0}) == "naive"
+
+
+def test_queued_replays_say_how_many_were_in_flight(tmp_path):
+    plain = json.loads(_report(tmp_path / "a.json", 9, False, "none", 3).read_text())
+    queued = {**plain, "reanchor": True, "queue": True, "max_in_flight": 2}
+    assert method(queued) == "naive re-anchored queued, 2 in flight"
+    assert method({**queued, "max_in_flight": 0}).endswith("queued, auto in flight")

@@ -321,6 +321,10 @@ def test_realtime_keeps_several_observations_in_flight_on_a_slow_link(env, tmp_p
                    for a, b in zip(records, records[1:], strict=False))
 
     assert overlapping(one_obs) == 0 and overlapping(three_obs) >= 2
+    # standing still for its first chunk the robot has nothing new to show: the second
+    # observation waits until it has executed actions of it
+    first, second = three_obs[0], three_obs[1]
+    assert second["step"] >= first["step"] + first["late_steps"]
 
 
 @pytest.mark.sim

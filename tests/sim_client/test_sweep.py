@@ -59,8 +59,11 @@ def test_a_cell_knows_the_weights_it_was_measured_with():
     _, sparc_hash = open_streams("sparc", cams)
     assert sparc_hash == load(alias_of("sparc")).weights_hash
     args = argparse.Namespace(seed=42, episodes=30, execute=8, delay=0, committed="auto",
-                              guidance="none", max_steps=0)
+                              guidance="none", max_steps=0, slowdown=1.0, queue=False)
     assert _cell_key(args, "p", "sparc", sparc_hash) != _cell_key(args, "p", "sparc", "other")
+    slowed = argparse.Namespace(**{**vars(args), "slowdown": 2.0})
+    assert _cell_key(slowed, "p", "sparc", sparc_hash) != _cell_key(args, "p", "sparc",
+                                                                     sparc_hash)
 
 
 def test_a_protocol_the_policy_cannot_run_is_an_error_line(tmp_path, capsys):
