@@ -88,7 +88,13 @@ def disrupted(rs: RelayedStream, policy: RecordingPolicy, disrupt) -> dict:
     decodes and the recovery, return the figures."""
     streamer = Streamer(rs.robot)
     streamer.wait_sent(BEFORE)
-    assert len(rs.robot.answered()) >= BEFORE // 2, rs.robot.counters("server")
+    # An edge in a process of its own drops its first frames for a second or more on the
+    # loaded 2-core host while its encoders open: wait for the stream to be answered, then
+    # go on to the same point of the scene's loop.
+    assert wait_for(lambda: len(rs.robot.answered()) >= BEFORE // 2, timeout=10), (
+        rs.robot.counters("edge"), rs.robot.counters("server"))
+    sent = len(streamer.sent)
+    streamer.wait_sent(sent + (BEFORE - sent) % LOOP)
     began = time.perf_counter()
     disrupt(rs)
     ended = time.perf_counter()
