@@ -48,3 +48,5 @@ def test_queued_replays_say_how_many_were_in_flight(tmp_path):
     queued = {**plain, "reanchor": True, "queue": True, "max_in_flight": 2}
     assert method(queued) == "naive re-anchored queued, 2 in flight"
     assert method({**queued, "max_in_flight": 0}).endswith("queued, auto in flight")
+    coded = {**queued, "codec": {"name": "sparc", "options": {}}}
+    assert method(coded) == "naive re-anchored queued, 2 in flight on sparc frames"
