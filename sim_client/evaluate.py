@@ -40,6 +40,7 @@ from sim_client.action_queue import (
 )
 from sim_client.action_queue import reanchor as reanchor_chunk
 from sparc_stream.config import ConfigError
+from sparc_stream.daemon_config import SimConfig
 from sparc_stream.types import Observation
 
 log = logging.getLogger(__name__)
@@ -205,21 +206,26 @@ def run_episode(env, policy, seed: int, execute: int, max_steps: int,
     return Episode(seed, False, steps, len(infer_ms), float(np.mean(infer_ms)))
 
 
+_ROBOT = SimConfig()  # the real-time robot's defaults, which the queued replay plays
+
+
 def run_queued_episode(env, policy, seed: int, max_steps: int,
                        streams: CodecStreams | None = None, delay: int = 0,
                        max_in_flight: int = 0, reanchor: bool = True,
-                       threshold: float = 0.5, margin: int = 1) -> Episode:
-    """The real-time robot's loop on a step clock: its :class:`ActionQueue`, asking rule
-    (:meth:`ActionQueue.needs_observation` at the round trip plus ``margin``, up to
-    ``max_in_flight`` observations spaced by :func:`may_send`) and stalls, with every
-    answer arriving exactly ``delay`` control steps after its observation. What `sparc
+                       threshold: float = _ROBOT.chunk_size_threshold,
+                       margin: int = _ROBOT.delay_margin_steps) -> Episode:
+    """The real-time robot's loop on a step clock: its :class:`ActionQueue` (the robot's
+    threshold and aggregation), asking rule (:meth:`ActionQueue.needs_observation` at the
+    round trip plus ``margin``, up to ``max_in_flight`` observations spaced by
+    :func:`may_send`) and stalls, with every answer arriving exactly ``delay`` control
+    steps after its observation. What `sparc
     demo --run-mode realtime` does, without the wall clock's jitter and load, and for
     delays the receding-horizon replay of :func:`run_episode` cannot take (over half a
     chunk, several observations in flight)."""
     env.reset(seed)
     if streams is not None:
         streams.reset()
-    queue = ActionQueue(policy.chunk_size, threshold, "latest_only", reanchor=reanchor)
+    queue = ActionQueue(policy.chunk_size, threshold, _ROBOT.aggregation, reanchor=reanchor)
     max_in_flight = max_in_flight or in_flight_for(delay, policy.chunk_size)
     in_flight: list[tuple[int, int, np.ndarray]] = []  # (arrival step, executed then, chunk)
     steps = executed = 0
