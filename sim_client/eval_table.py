@@ -24,18 +24,18 @@ from typing import Any
 
 
 def method(report: dict) -> str:
-    slowed = f" slowed x{report['slowdown']:g}" if report.get("slowdown", 1.0) != 1.0 else ""
+    suffix = f" slowed x{report['slowdown']:g}" if report.get("slowdown", 1.0) != 1.0 else ""
     if report.get("queue"):  # the real-time robot's queue on a step clock
-        slowed += f" queued, {report['max_in_flight'] or 'auto'} in flight"
+        suffix += f" queued, {report['max_in_flight'] or 'auto'} in flight"
     if report.get("codec"):  # frames through a codec, not raw
-        slowed += f" on {report['codec']['name']} frames"
+        suffix += f" on {report['codec']['name']} frames"
     if not report.get("delay"):
-        return "lockstep" + slowed
+        return "lockstep" + suffix
     if report.get("guidance") == "rtc":
         base = "rtc"
     else:
         base = "trained" if report.get("committed_passed") else "naive"
-    return (f"{base} re-anchored" if report.get("reanchor") else base) + slowed
+    return (f"{base} re-anchored" if report.get("reanchor") else base) + suffix
 
 
 def column(report: dict) -> tuple[int, str, str, int]:

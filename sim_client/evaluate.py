@@ -218,10 +218,9 @@ def run_queued_episode(env, policy, seed: int, max_steps: int,
     threshold and aggregation), asking rule (:meth:`ActionQueue.needs_observation` at the
     round trip plus ``margin``, up to ``max_in_flight`` observations spaced by
     :func:`may_send`) and stalls, with every answer arriving exactly ``delay`` control
-    steps after its observation. What `sparc
-    demo --run-mode realtime` does, without the wall clock's jitter and load, and for
-    delays the receding-horizon replay of :func:`run_episode` cannot take (over half a
-    chunk, several observations in flight)."""
+    steps after its observation. What `sparc demo --run-mode realtime` does, without the
+    wall clock's jitter and load, and for delays the receding-horizon replay of
+    :func:`run_episode` cannot take (over half a chunk, several observations in flight)."""
     env.reset(seed)
     if streams is not None:
         streams.reset()
