@@ -149,9 +149,14 @@ class EntropyBottleneck(nn.Module):
         return z_hat, _lower_bound(lik, LIKELIHOOD_BOUND)
 
     @torch.no_grad()
-    def update(self) -> None:
-        """Build the per-channel pmf tables over ``-tail..tail`` (float64, deterministic)."""
-        self.medians.copy_(self._find_medians())
+    def update(self, find_medians: bool = True) -> None:
+        """Build the per-channel pmf tables over ``-tail..tail`` (float64), around medians
+        found again (after training) or, with ``find_medians=False``, those the weights
+        carry. A loaded model keeps its own: found again, they moved by 1.5e-8 on another
+        CPU (its float64 matmul rounds differently), and two ends on two machines would
+        quantize the hyper-latent around different medians."""
+        if find_medians:
+            self.medians.copy_(self._find_medians())
         k = torch.arange(-self.tail, self.tail + 1, dtype=torch.float64)
         centres = self.medians.double().view(-1, 1, 1) + k.view(1, 1, -1)
         pmf = self._likelihood(centres).view(self.channels, -1).clamp_min(0.0)

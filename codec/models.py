@@ -83,9 +83,10 @@ class MeanScaleHyperprior(nn.Module):
             "b": -torch.log2(y_lik),
         }
 
-    def update(self) -> None:
-        """Build the coding tables; required before any compress/decompress."""
-        self.entropy_bottleneck.update()
+    def update(self, find_medians: bool = True) -> None:
+        """Build the coding tables; required before any compress/decompress (see
+        EntropyBottleneck.update for ``find_medians``)."""
+        self.entropy_bottleneck.update(find_medians)
         self.gaussian_conditional.update()
 
 

@@ -122,8 +122,8 @@ class SPARC(nn.Module):
         return state, camera
 
     # ---- coding (batch of one, CPU) --------------------------------------------------
-    def update(self) -> None:
-        self.backbone.update()
+    def update(self, find_medians: bool = True) -> None:
+        self.backbone.update(find_medians)
 
     def coding_state(self, z_hat: torch.Tensor, memory: torch.Tensor | None,
                      state: np.ndarray | None, camera: int, mask_ratio: float | None,

@@ -72,9 +72,11 @@ def _config_from(d: dict) -> SparcConfig:
     return SparcConfig(**d)
 
 
-def _finish(model: SPARC, manifest: dict) -> LoadedModel:
+def _finish(model: SPARC, manifest: dict, find_medians: bool = False) -> LoadedModel:
+    """``model`` ready to code: its tables built around the medians its weights carry (an
+    untrained model's are found here: ``find_medians``)."""
     model.eval()
-    model.update()
+    model.update(find_medians)
     sd = model.state_dict()
     return LoadedModel(model, manifest["model_id"], weights_hash(sd), manifest)
 
@@ -88,7 +90,7 @@ def initial_model(name: str) -> LoadedModel:
         model = SPARC(cfg)
     manifest = {"model_id": f"{name}-N{cfg.N}M{cfg.M}-init{INIT_SEED}", "config": cfg.to_dict(),
                 "trained": False}
-    return _finish(model, manifest)
+    return _finish(model, manifest, find_medians=True)
 
 
 def weights_path(name_or_path: str) -> pathlib.Path:

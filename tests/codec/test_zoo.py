@@ -11,7 +11,15 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from codec.streams import open_decoders
-from codec.zoo import ZOO_DIR, ModelNotFound, WeightsMismatch, initial_model, load, save
+from codec.zoo import (
+    ZOO_DIR,
+    ModelNotFound,
+    WeightsMismatch,
+    initial_model,
+    load,
+    save,
+    weights_hash,
+)
 from server.daemon import main as server_main
 from sparc_stream.daemon_config import ServerConfig
 
@@ -36,6 +44,25 @@ CODECS = sorted(p.stem for p in ZOO_DIR.glob("*.json") if "alias" not in _manife
 def test_the_shipped_models_hash_to_their_manifests(name):
     lm = load(name)
     assert lm.weights_hash == _manifest(name)["weights_hash"] and lm.manifest["trained"]
+
+
+def test_a_loaded_model_codes_around_the_medians_its_weights_carry(saved):
+    """Found again at load, the medians came out 1.5e-8 off the shipped ones on another
+    CPU: the composed model's hash no longer matched, and two ends on two machines
+    would quantize around different medians. A loaded model keeps its own."""
+    path, _ = saved
+    stored = load_file(str(path))
+    key = "backbone.entropy_bottleneck.medians"
+    shifted = {**stored, key: stored[key] + 0.25}  # not where a bisection would land
+    moved = path.with_name("moved.safetensors")
+    save_file(shifted, str(moved))
+    manifest = json.loads(path.with_suffix(".json").read_text())
+    moved.with_suffix(".json").write_text(json.dumps(
+        {**manifest, "weights_hash": weights_hash(shifted)}))
+    lm = load(str(moved))
+    assert torch.equal(lm.model.state_dict()[key], shifted[key])
+    lm.model.update()  # what training does before it saves: found again
+    assert not torch.equal(lm.model.state_dict()[key], shifted[key])
 
 
 def test_a_temporal_prior_is_not_a_codec_but_composes_one():
