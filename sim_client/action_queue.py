@@ -11,7 +11,11 @@ count (holding its pose, it is still where the chunk starts), which is also how
 `sparc eval --delay` replays a delay: the first chunk of an episode, waited for
 standing still, is executed from row 0. With ``reanchor`` the rest of an arriving
 chunk is first shifted by :func:`reanchor` for the actions executed since its
-observation.
+observation. With ``look_before_grip`` a gripper change is made only from a chunk
+planned from the pose it starts at (answering an observation no action has followed):
+before one planned from an older pose the queue empties and stalls (``looking``) until
+the answer to an observation of the still pose arrives; answers to older ones are
+dropped (``unlooked``).
 """
 
 from __future__ import annotations
@@ -157,7 +161,8 @@ class ActionQueue:
     """Thread-safe: the receiver thread calls :meth:`add_chunk`, the control loop the rest."""
 
     def __init__(self, chunk_size: int, chunk_size_threshold: float = 0.5,
-                 aggregation: str = "weighted_average", reanchor: bool = False):
+                 aggregation: str = "weighted_average", reanchor: bool = False,
+                 look_before_grip: bool = False):
         if aggregation not in AGGREGATE:
             raise ValueError(f"aggregation {aggregation!r} is not one of {sorted(AGGREGATE)}")
         if not 0.0 <= chunk_size_threshold <= 1.0:
@@ -170,6 +175,11 @@ class ActionQueue:
         self._actions: dict[int, np.ndarray] = {}
         self._lock = threading.Lock()
         self.reanchor = reanchor
+        self.look_before_grip = look_before_grip
+        self._fresh: set[int] = set()  # steps whose action was planned from the pose it starts at
+        self.looking = False  # stopped before a gripper change, waiting for a fresh plan
+        self.looks = 0  # times it stopped so
+        self.unlooked = 0  # chunks dropped while looking: planned from an older pose
         # executed actions, newest last: as many as a chunk of the wire can outlast
         self._executed: deque[np.ndarray] = deque(maxlen=MAX_CHUNK)
         self.next_step = 0  # the step the robot executes next
@@ -196,15 +206,20 @@ class ActionQueue:
             raise ValueError(f"executed_since must be >= 0, got {executed_since}")
         actions = _chunk(actions)
         with self._lock:
+            if self.looking:
+                if executed_since > 0:
+                    self.unlooked += 1
+                    return 0
+                self.looking = False
             if self.reanchor and 0 < executed_since < len(actions):
                 if executed_since > len(self._executed):
                     raise ValueError(f"{executed_since} actions executed since the "
                                      f"observation, but the queue executed "
                                      f"{len(self._executed)} since its reset")
                 actions = reanchor(actions, list(self._executed)[-executed_since:])
-            return self._add(self.next_step - executed_since, actions)
+            return self._add(self.next_step - executed_since, actions, fresh=executed_since == 0)
 
-    def _add(self, first_step: int, actions: np.ndarray) -> int:
+    def _add(self, first_step: int, actions: np.ndarray, fresh: bool = False) -> int:
         kept = 0
         for i, action in enumerate(actions):
             step = first_step + i
@@ -213,6 +228,7 @@ class ActionQueue:
                 continue
             old = self._actions.get(step)
             self._actions[step] = action if old is None else self._aggregate(old, action)
+            (self._fresh.add if fresh else self._fresh.discard)(step)
             kept += 1
         if kept == 0:
             self.stale_chunks += 1
@@ -222,6 +238,13 @@ class ActionQueue:
         """The action for the current step (None counts a stall); advances the step."""
         with self._lock:
             action = self._actions.pop(self.next_step, None)
+            if action is not None and self._must_look(action):
+                self._actions.clear()
+                self._fresh.clear()
+                self.looking = True
+                self.looks += 1
+                action = None
+            self._fresh.discard(self.next_step)
             for s in [s for s in self._actions if s < self.next_step]:
                 del self._actions[s]
             self.next_step += 1
@@ -230,6 +253,15 @@ class ActionQueue:
             else:
                 self._executed.append(action)
             return action
+
+    def _must_look(self, action: np.ndarray) -> bool:
+        """With ``look_before_grip``: ``action`` changes the gripper (closes an open one,
+        opens a closed one) and was planned from an observation older than the pose it
+        would be executed at."""
+        if not self.look_before_grip or self.next_step in self._fresh:
+            return False
+        gripper = self._executed[-1][-1] if self._executed else GRIPPER_OPEN
+        return (float(action[-1]) > 0) != (float(gripper) > 0)
 
     def needs_observation(self, min_actions: int = 0) -> bool:
         """True when the queue has fallen to the threshold fraction of a chunk, or to
@@ -254,4 +286,6 @@ class ActionQueue:
         with self._lock:
             self._actions.clear()
             self._executed.clear()
+            self._fresh.clear()
+            self.looking = False
             self.next_step = 0

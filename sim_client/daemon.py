@@ -161,12 +161,17 @@ class SimClient:
             else:
                 ask_at = self.delay.steps + self.cfg.delay_margin_steps
                 ask = queue is None or queue.needs_observation(ask_at)
+            looking = queue is not None and queue.looking
             if ask:
                 self._expire_in_flight(in_flight, ep)
-                if self._may_observe(in_flight, ep):
+                if self._look_out(in_flight, ep) if looking else self._may_observe(in_flight,
+                                                                                   ep):
                     pending = self._observe(ep, self._committed(queue))
                     in_flight[pending.sent.seq] = pending
             action = queue.pop() if queue is not None else None
+            if queue is not None and queue.looks > ep.looks:
+                self.metrics.count("looks_before_grip", queue.looks - ep.looks)
+                ep.looks = queue.looks
             if self._execute(action, ep, len(queue) if queue is not None else 0):
                 return
             self._telemetry()
@@ -200,6 +205,12 @@ class SimClient:
         """:func:`~sim_client.action_queue.may_send` for the observations in flight."""
         since = _executed(ep) - next(reversed(in_flight.values())).executed if in_flight else 0
         return may_send(len(in_flight), since, self.delay.steps, self.max_in_flight())
+
+    def _look_out(self, in_flight: dict[int, _Pending], ep: EpisodeResult) -> bool:
+        """Whether a robot stopped to look before a gripper change (ActionQueue.looking)
+        still has to send the observation of its still pose: the answers to those sent
+        before it stopped are dropped, so the in-flight limit does not hold it back."""
+        return not any(p.executed == _executed(ep) for p in in_flight.values())
 
     def max_in_flight(self) -> int:
         """``max_in_flight``, or with 0 what the measured round trip needs (one before the
@@ -256,7 +267,8 @@ class SimClient:
         if self.chunk_size is None:
             return None
         return ActionQueue(self.chunk_size, self.cfg.chunk_size_threshold, self.cfg.aggregation,
-                           reanchor=self.cfg.reanchor)
+                           reanchor=self.cfg.reanchor,
+                           look_before_grip=self.cfg.look_before_grip)
 
     def _committed(self, queue: ActionQueue | None) -> np.ndarray | None:
         """The queued actions the robot executes before an answer can arrive, as many as

@@ -10,7 +10,8 @@ chunking: the committed actions conditioned on) or ``rtc`` (inference-time
 guidance), each ``re-anchored`` when the robot shifted the chunks for its committed
 actions (`sparc eval --reanchor`; reports without the key predate it), and
 ``slowed xS`` when each chunk ran S times slower (`sparc eval --slowdown`), ``queued, N
-in flight`` for the real-time robot's queue on a step clock (`sparc eval --queue`), ``on C
+in flight`` for the real-time robot's queue on a step clock (`sparc eval --queue`; ``looks
+before gripping`` with `--look-before-grip`), ``on C
 frames`` when every frame went through codec C (`sparc eval --codec`). Every
 figure comes from the reports; the table says which file.
 """
@@ -27,6 +28,8 @@ def method(report: dict) -> str:
     suffix = f" slowed x{report['slowdown']:g}" if report.get("slowdown", 1.0) != 1.0 else ""
     if report.get("queue"):  # the real-time robot's queue on a step clock
         suffix += f" queued, {report['max_in_flight'] or 'auto'} in flight"
+        if report.get("look_before_grip"):
+            suffix += ", looks before gripping"
     if report.get("codec"):  # frames through a codec, not raw
         suffix += f" on {report['codec']['name']} frames"
     if not report.get("delay"):

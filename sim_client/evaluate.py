@@ -212,19 +212,22 @@ _ROBOT = SimConfig()  # the real-time robot's defaults, which the queued replay 
 def run_queued_episode(env, policy, seed: int, max_steps: int,
                        streams: CodecStreams | None = None, delay: int = 0,
                        max_in_flight: int = 0, reanchor: bool = True,
+                       look_before_grip: bool = _ROBOT.look_before_grip,
                        threshold: float = _ROBOT.chunk_size_threshold,
                        margin: int = _ROBOT.delay_margin_steps) -> Episode:
     """The real-time robot's loop on a step clock: its :class:`ActionQueue` (the robot's
     threshold and aggregation), asking rule (:meth:`ActionQueue.needs_observation` at the
     round trip plus ``margin``, up to ``max_in_flight`` observations spaced by
-    :func:`may_send`) and stalls, with every answer arriving exactly ``delay`` control
-    steps after its observation. What `sparc demo --run-mode realtime` does, without the
-    wall clock's jitter and load, and for delays the receding-horizon replay of
-    :func:`run_episode` cannot take (over half a chunk, several observations in flight)."""
+    :func:`may_send`, and at once when it stops to look before gripping) and stalls,
+    with every answer arriving exactly ``delay`` control steps after its observation.
+    What `sparc demo --run-mode realtime` does, without the wall clock's jitter and load,
+    and for delays the receding-horizon replay of :func:`run_episode` cannot take (over
+    half a chunk, several observations in flight)."""
     env.reset(seed)
     if streams is not None:
         streams.reset()
-    queue = ActionQueue(policy.chunk_size, threshold, _ROBOT.aggregation, reanchor=reanchor)
+    queue = ActionQueue(policy.chunk_size, threshold, _ROBOT.aggregation, reanchor=reanchor,
+                        look_before_grip=look_before_grip)
     max_in_flight = max_in_flight or in_flight_for(delay, policy.chunk_size)
     in_flight: list[tuple[int, int, np.ndarray]] = []  # (arrival step, executed then, chunk)
     steps = executed = 0
@@ -239,8 +242,9 @@ def run_queued_episode(env, policy, seed: int, max_steps: int,
     while steps < max_steps:
         arrive()
         since = executed - in_flight[-1][1] if in_flight else 0
-        if queue.needs_observation(delay + margin) and may_send(len(in_flight), since, delay,
-                                                                max_in_flight):
+        if (queue.looking and not (in_flight and since == 0)) or (
+                queue.needs_observation(delay + margin)
+                and may_send(len(in_flight), since, delay, max_in_flight)):
             obs = env.observe(with_images=True)
             chunk = policy.infer(streams.roundtrip(obs) if streams is not None else obs)
             infer_ms.append(chunk.timings.get("infer_ms", 0.0))
@@ -264,7 +268,8 @@ def play_episode(env, policy, seed: int, cfg: argparse.Namespace, max_steps: int
     """One episode of the protocol ``cfg`` asks for (`sparc eval`'s options)."""
     if cfg.queue:
         return run_queued_episode(env, policy, seed, max_steps, streams, delay=cfg.delay,
-                                  max_in_flight=cfg.max_in_flight, reanchor=cfg.reanchor)
+                                  max_in_flight=cfg.max_in_flight, reanchor=cfg.reanchor,
+                                  look_before_grip=cfg.look_before_grip)
     return run_episode(env, policy, seed, cfg.execute, max_steps, streams, delay=cfg.delay,
                        pass_committed=cfg.pass_committed, reanchor=cfg.reanchor,
                        slowdown=cfg.slowdown)
@@ -273,7 +278,7 @@ def play_episode(env, policy, seed: int, cfg: argparse.Namespace, max_steps: int
 _WORKER: dict[str, Any] = {}
 # what a worker needs of `sparc eval`'s options to play an episode
 PROTOCOL_KEYS = ("execute", "max_steps", "delay", "pass_committed", "reanchor", "slowdown",
-                 "queue", "max_in_flight")
+                 "queue", "max_in_flight", "look_before_grip")
 
 
 def _init_worker(policy_path: str, threads: int, codec: str | None,
@@ -433,6 +438,11 @@ def add_protocol_arguments(parser: argparse.ArgumentParser, episodes: int = 50,
     parser.add_argument("--max-in-flight", type=int, default=0,
                         help="with --queue: observations awaiting their answer at once (0, as "
                              "the robot: as many as the delay needs, one up to half a chunk)")
+    parser.add_argument("--look-before-grip", action=argparse.BooleanOptionalAction,
+                        default=_ROBOT.look_before_grip,
+                        help="with --queue: stop before a gripper change planned from an "
+                             "older pose, and make it from a plan of the still pose, as the "
+                             "robot does (files made before this option are --no-look-before-grip)")
     parser.add_argument("--guidance", choices=("none", "rtc"), default="none",
                         help="with --delay: rtc steers a policy trained without delays towards "
                              "its committed actions and previous chunk (inference-time RTC)")
@@ -522,7 +532,8 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         "image_size": policy.image_size, "lockstep": args.delay == 0, "delay": args.delay,
         "committed_passed": args.pass_committed, "max_delay": getattr(policy, "max_delay", 0),
         "guidance": args.guidance, "reanchor": args.reanchor, "slowdown": args.slowdown,
-        **({"queue": True, "max_in_flight": args.max_in_flight} if args.queue else {}),
+        **({"queue": True, "max_in_flight": args.max_in_flight,
+            "look_before_grip": args.look_before_grip} if args.queue else {}),
         "wall_s": round(time.perf_counter() - t0, 1),
         "argv": [pathlib.Path(sys.argv[0]).name, *sys.argv[1:]],
         "tasks": results,

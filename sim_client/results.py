@@ -30,6 +30,7 @@ class EpisodeResult:
     stale_answers: int = 0  # chunks answering no observation of this episode
     server_drops: int = 0  # observations in flight the server said it gave up on (re-observed)
     overruns: int = 0  # realtime ticks that ran longer than the control period
+    looks: int = 0  # stops to observe before a gripper change (look_before_grip)
     interrupted: bool = False  # stopped (SIGINT/SIGTERM) before success or the horizon
     roundtrip_ms: list[float] = field(default_factory=list)
     wall_s: float = 0.0
@@ -54,6 +55,7 @@ def report(cfg: SimConfig, client, metrics: Metrics, complete: bool, wall_s: flo
         "extra_latency_ms": cfg.extra_latency_ms, "extra_jitter_ms": cfg.extra_jitter_ms,
         "committed": cfg.committed, "max_in_flight": cfg.max_in_flight,
         "hold_for_answer": cfg.hold_for_answer, "reanchor": cfg.reanchor,
+        "look_before_grip": cfg.look_before_grip,
         "delay_margin_steps": cfg.delay_margin_steps,
         "horizon": client.horizon, "complete": complete, "wall_s": round(wall_s, 2),
         "success_rate": sum(e["success"] for e in episodes) / n if n else None,

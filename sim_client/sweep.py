@@ -68,7 +68,8 @@ def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str,
             "max_steps": args.max_steps,
             **({"reanchor": args.reanchor} if args.delay else {}),
             **({"slowdown": args.slowdown} if args.slowdown != 1.0 else {}),
-            **({"queue": True, "max_in_flight": args.max_in_flight} if args.queue else {})}
+            **({"queue": True, "max_in_flight": args.max_in_flight,
+                "look_before_grip": args.look_before_grip} if args.queue else {})}
 
 
 QUICK_CODECS = ("none", "jpeg:quality=20", "h264:crf=46", "sparc:weights=perceptual-temporal-q1")

@@ -275,6 +275,13 @@ class SimConfig:
                           "its first rows would have moved and the actions executed since "
                           "its observation did not, so the correction the policy planned "
                           "first is still made (sim_client.action_queue.reanchor)")
+    # The step-clock replay (`sparc eval --queue`, shipped policy, raw frames, 30 seeds from
+    # 42, results/queue): Stack 21 -> 24/30 at a 4-step delay, 17 -> 20 at 8, 14 -> 17 at 12;
+    # PickPlaceCan 27 -> 29 at 8, 20 -> 28 at 12. At no delay every chunk is fresh: no look.
+    look_before_grip: bool = _opt(True, "real time: before a gripper change planned from an "
+                                  "observation older than the pose it would happen at, stop, "
+                                  "observe and make the change from the answer to that still "
+                                  "pose, as lockstep does (sim_client.action_queue)")
     delay_margin_steps: int = _opt(1, "real time: control steps added to the measured round "
                                    "trip, for the committed prefix and for when to ask")
     hold_for_answer: bool = _opt(False, "real time: execute chunk * (1 - threshold) actions "

@@ -119,6 +119,10 @@ def add_realtime_arguments(p: argparse.ArgumentParser) -> None:
                    help="realtime: shift each arriving chunk by the pose its rows for the "
                         "actions executed since its observation would have moved and those "
                         "actions did not (the policy's first correction is still made)")
+    p.add_argument("--look-before-grip", action=argparse.BooleanOptionalAction,
+                   default=SimConfig().look_before_grip,
+                   help="realtime: stop before a gripper change planned from an older pose "
+                        "and make it from the answer to an observation of the still pose")
     p.add_argument("--hold-for-answer", action="store_true",
                    help="realtime: execute the rows lockstep executes, then hold the pose "
                         "until the next answer (a late answer costs time, not precision)")
@@ -227,6 +231,7 @@ def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib
                 "--max-in-flight", str(args.max_in_flight),
                 *(["--hold-for-answer"] if args.hold_for_answer else []),
                 *([] if args.reanchor else ["--no-reanchor"]),
+                "--look-before-grip" if args.look_before_grip else "--no-look-before-grip",
                 "--results-json", str(workdir / "sim.json"),
                 "--startup-timeout-s", str(args.startup_timeout),
                 *(["--rerun", str(workdir / "sim.rrd")] if args.rerun else []),

@@ -156,7 +156,8 @@ def cell_key(args, cell: Cell) -> dict[str, Any]:
             **({"chunk_size_threshold": args.chunk_size_threshold}
                if args.chunk_size_threshold != SimConfig().chunk_size_threshold else {}),
             # cells measured before re-anchoring existed ran without it: measured again
-            **({"reanchor": args.reanchor} if cell.run_mode == "realtime" else {})}
+            **({"reanchor": args.reanchor, "look_before_grip": args.look_before_grip}
+               if cell.run_mode == "realtime" else {})}
 
 
 def seeds(args) -> list[int]:
@@ -232,7 +233,8 @@ def daemon_namespace(args, run_mode: str, codec: str, weights: str) -> argparse.
         control_freq=args.control_freq, aggregation=args.aggregation, extra_latency_ms=0.0,
         extra_jitter_ms=0.0, committed=args.committed, max_in_flight=args.max_in_flight,
         guidance=args.guidance, hold_for_answer=False, batch_cameras=False,
-        reanchor=args.reanchor, chunk_size_threshold=args.chunk_size_threshold,
+        reanchor=args.reanchor, look_before_grip=args.look_before_grip,
+        chunk_size_threshold=args.chunk_size_threshold,
         codec=codec, codec_weights=weights,
         policy_path=args.policy_path, image_size=args.image_size, threads=args.threads,
         rerun=None, startup_timeout=args.startup_timeout, timeout=timeout,

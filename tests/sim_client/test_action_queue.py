@@ -151,3 +151,38 @@ def test_enough_observations_in_flight_to_keep_the_queue_fed():
     assert [in_flight_for(d, 16) for d in (0, 4, 8, 9, 12, 15, 20)] == [1, 1, 1, 2, 3, 3, 3]
     with pytest.raises(ValueError, match="positive"):
         in_flight_for(4, 0)
+
+
+def gripping(grip_from: int, n=4):
+    """A 7-D chunk moving +x, its gripper open (-1) before row ``grip_from``, closed after."""
+    actions = np.zeros((n, 7), np.float32)
+    actions[:, 0] = 0.1
+    actions[:, 6] = np.where(np.arange(n) < grip_from, -1.0, 1.0)
+    return actions
+
+
+def test_a_gripper_change_planned_from_an_older_pose_waits_for_a_fresh_plan():
+    for look in (False, True):
+        q = ActionQueue(chunk_size=4, aggregation="latest_only", look_before_grip=look)
+        q.add_answer(gripping(4), executed_since=0)  # fresh: planned from this pose
+        q.pop(), q.pop()
+        q.add_answer(gripping(3), executed_since=2)  # 2 actions late: rows 2 (open), 3 (close)
+        assert q.pop()[6] == -1.0  # no change: executed
+        if not look:
+            assert q.pop()[6] == 1.0 and q.looks == 0
+            continue
+        assert q.pop() is None and q.looking and q.looks == 1 and len(q) == 0  # stopped
+        assert q.needs_observation()
+        assert q.add_answer(gripping(1), executed_since=1) == 0 and q.unlooked == 1  # older pose
+        assert q.pop() is None and q.stalls == 2
+        assert q.add_answer(gripping(1), executed_since=0) == 4 and not q.looking
+        assert [float(q.pop()[6]) for _ in range(4)] == [-1.0, 1.0, 1.0, 1.0]  # fresh: closes
+        assert q.looks == 1
+
+
+def test_a_fresh_plan_may_change_the_gripper_at_once():
+    q = ActionQueue(chunk_size=4, aggregation="latest_only", look_before_grip=True)
+    q.add_answer(gripping(0), executed_since=0)  # the first chunk, waited for standing still
+    assert q.pop()[6] == 1.0 and q.looks == 0
+    q.reset()
+    assert not q.looking and q.pop() is None and q.looks == 0

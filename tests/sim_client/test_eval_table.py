@@ -50,3 +50,6 @@ def test_queued_replays_say_how_many_were_in_flight(tmp_path):
     assert method({**queued, "max_in_flight": 0}).endswith("queued, auto in flight")
     coded = {**queued, "codec": {"name": "sparc", "options": {}}}
     assert method(coded) == "naive re-anchored queued, 2 in flight on sparc frames"
+    looking = {**queued, "look_before_grip": True}
+    assert method(looking) == "naive re-anchored queued, 2 in flight, looks before gripping"
+    assert method({**queued, "look_before_grip": False}) == method(queued)

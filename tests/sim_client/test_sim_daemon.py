@@ -53,9 +53,12 @@ class Responder:
     tells the robot it dropped the first ``drop`` after those (each notice preceded by one
     for an observation the robot never sent, which it must ignore)."""
 
-    def __init__(self, zs, chunk: int, ignore: int = 0, max_committed: int = 0, drop: int = 0):
+    def __init__(self, zs, chunk: int, ignore: int = 0, max_committed: int = 0, drop: int = 0,
+                 close_from: int = 0):
         self.chunk, self.ignore, self.max_committed = chunk, ignore, max_committed
         self.drop = drop
+        self.close_from = close_from  # answers before this one keep the gripper open (-1)
+        self.answers = 0
         self.arrived: dict[int, float] = {}  # obs seq -> perf_counter when complete here
         self.metrics = Metrics("responder")
         self.obs: list[wire.Obs] = []
@@ -92,7 +95,9 @@ class Responder:
                 continue
             actions = np.zeros((self.chunk, 7), np.float32)
             actions[:, 0] = np.arange(self.chunk) / 100
-            actions[:, 1], actions[:, -1] = 0.5, 1.0
+            actions[:, 1] = 0.5
+            actions[:, -1] = 1.0 if self.answers >= self.close_from else -1.0
+            self.answers += 1
             self._pub.put(wire.Actions(robot=ROBOT, obs_seq=o.seq, actions=actions,
                                        timings={"policy_ms": 1.0}, server_id="scripted",
                                        max_committed=self.max_committed))
@@ -114,7 +119,8 @@ def env():
     e.close()
 
 
-def run_sim(env, tmp_path, chunk=None, ignore=0, max_committed=0, drop=0, **overrides):
+def run_sim(env, tmp_path, chunk=None, ignore=0, max_committed=0, drop=0, close_from=0,
+            **overrides):
     from sim_client.daemon import main
 
     ep = session.loopback()
@@ -123,7 +129,8 @@ def run_sim(env, tmp_path, chunk=None, ignore=0, max_committed=0, drop=0, **over
                     zenoh=local(connect=(ep,)), **overrides)
     rec = RecordingEnv(env)
     with open_session(local(listen=(ep,))) as zs:
-        responder = Responder(zs, chunk, ignore, max_committed, drop) if chunk else None
+        responder = (Responder(zs, chunk, ignore, max_committed, drop, close_from)
+                     if chunk else None)
         try:
             rc = main(cfg, env=rec)
         finally:
@@ -345,3 +352,28 @@ def test_holding_for_the_answer_runs_locksteps_rows_on_the_wall_clock(env, tmp_p
     assert report["hold_for_answer"] is True
     with pytest.raises(ConfigError, match="max_in_flight"):
         SimConfig(hold_for_answer=True, max_in_flight=2).validate()
+
+
+@pytest.mark.sim
+def test_realtime_looks_before_a_gripper_change_planned_from_an_older_pose(env, tmp_path):
+    """The first chunk keeps the gripper open, every later one closes it. The second
+    answers an observation the robot has moved on from: it stops before closing, observes
+    its still pose, and closes on the answer to that (executed from its first row)."""
+    for look in (False, True):
+        rc, report, executed, _ = run_sim(env, tmp_path, chunk=8, horizon=40,
+                                          control_freq=20.0, extra_latency_ms=100.0,
+                                          obs_timeout_s=5.0, close_from=1,
+                                          look_before_grip=look)
+        assert rc == 0 and report["look_before_grip"] is look
+        (ep,) = report["episodes"]
+        records = report["observations"]
+        closed = next(i for i, a in enumerate(executed) if a[-1] > 0)
+        answered = [r for r in records if r["step"] + r["late_steps"] <= closed]
+        if not look:
+            assert ep["looks"] == 0 and answered[-1]["executed_since"] > 0
+            continue
+        assert ep["looks"] == 1
+        assert answered[-1]["executed_since"] == 0  # the chunk it closed on: a still pose
+        assert round(float(executed[closed][0]) * 100) == 0  # from its first row
+        stopped = executed[answered[-1]["step"]: closed]  # held while its answer came
+        assert len(stopped) >= 2 and all(a[1] == 0 and a[-1] < 0 for a in stopped)
