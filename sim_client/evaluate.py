@@ -41,6 +41,7 @@ from sim_client.action_queue import (
 from sim_client.action_queue import reanchor as reanchor_chunk
 from sparc_stream.config import ConfigError
 from sparc_stream.daemon_config import SimConfig
+from sparc_stream.procs import sigterm_interrupts
 from sparc_stream.types import Observation
 
 log = logging.getLogger(__name__)
@@ -315,30 +316,38 @@ def load_eval_policy(path: str, guidance: str = "none"):
     return with_options(policy, {"guidance": guidance}) if guidance != "none" else policy
 
 
+def _indexed_episode(task: str, cfg: argparse.Namespace, index: int
+                     ) -> tuple[int, tuple[Episode, list[float], list[int]]]:
+    return index, _worker_episode(task, cfg.seed + index, cfg)
+
+
 def _parallel_episodes(task: str, cfg: argparse.Namespace,
                        streams: CodecStreams | None) -> tuple[list[Episode], int]:
     """Episodes of ``task`` over ``cfg.workers`` processes, in seed order; each worker keeps
-    its policy and sim across episodes. Codec figures land in ``streams``' counters."""
+    its policy and sim across episodes. Codec figures land in ``streams``' counters.
+
+    SIGTERM (and Ctrl-C) stop the workers with it: killed alone, a parent left them
+    running their episodes on the CPUs of whatever was measured next."""
+    import functools
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from sim_client.envs import TASKS
 
     codec = streams.name if streams is not None else None
     options = streams.options if streams is not None else {}
     ctx = multiprocessing.get_context("spawn")  # torch and MuJoCo do not survive fork
+    protocol = argparse.Namespace(**{k: v for k, v in vars(cfg).items()
+                                     if k in (*PROTOCOL_KEYS, "seed")})
     done: dict[int, tuple] = {}
-    with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(str(cfg.policy), cfg.threads, codec, options,
-                                       cfg.guidance)) as pool:
-        protocol = argparse.Namespace(**{k: v for k, v in vars(cfg).items()
-                                         if k in PROTOCOL_KEYS})
-        futures = {pool.submit(_worker_episode, task, cfg.seed + i, protocol): i
-                   for i in range(cfg.episodes)}
-        bar = tqdm(as_completed(futures), total=len(futures), desc=f"eval {task}", unit="ep",
+    with sigterm_interrupts(), ctx.Pool(cfg.workers, initializer=_init_worker,
+                                         initargs=(str(cfg.policy), cfg.threads, codec,
+                                                   options, cfg.guidance)) as pool:
+        results = pool.imap_unordered(functools.partial(_indexed_episode, task, protocol),
+                                      range(cfg.episodes))
+        bar = tqdm(results, total=cfg.episodes, desc=f"eval {task}", unit="ep",
                    file=sys.stderr)
-        for fut in bar:
-            done[futures[fut]] = fut.result()
+        for index, result in bar:
+            done[index] = result
             bar.set_postfix(success=f"{sum(r[0].success for r in done.values())}/{len(done)}")
     episodes = [done[i][0] for i in sorted(done)]
     if streams is not None:

@@ -35,7 +35,7 @@ import yaml
 from sparc_stream import demo_capture, demo_report
 from sparc_stream.config import ConfigError
 from sparc_stream.daemon_config import AGGREGATIONS, SimConfig
-from sparc_stream.procs import Child, ChildFailed, Group
+from sparc_stream.procs import Child, ChildFailed, Group, sigterm_interrupts
 from sparc_stream.session import TRANSPORT, ZenohConfig, loopback, open_session
 
 log = logging.getLogger(__name__)
@@ -281,10 +281,6 @@ def _wait_for_sim(group: Group, sim_log: pathlib.Path, timeout: float | None) ->
         time.sleep(0.25)
 
 
-def raise_interrupt(signum, frame):
-    raise KeyboardInterrupt(signal.Signals(signum).name)
-
-
 def supervise(args, group: Group, observer_cfg: ZenohConfig, workdir: pathlib.Path,
               settle_s: float = 0.0, watch: Callable[[Group, Any], None] | None = None):
     """Run the children until the sim is done (then ``settle_s`` more, for the others' last
@@ -336,17 +332,15 @@ def run_demo(args) -> int:
     print(f"sparc demo: {args.episodes} {args.task} episodes, codec {args.codec}, "
           f"{args.run_mode}; logs in {workdir}", flush=True)
     t0 = time.perf_counter()
-    previous = signal.signal(signal.SIGTERM, raise_interrupt)
     try:
-        observer = supervise(args, group, observer_cfg, workdir)
+        with sigterm_interrupts():
+            observer = supervise(args, group, observer_cfg, workdir)
     except (ChildFailed, TimeoutError) as e:
         print(f"sparc demo failed: {e}", file=sys.stderr)
         return EXIT_FAILED
     except KeyboardInterrupt:
         print("sparc demo interrupted; every child stopped", file=sys.stderr)
         return EXIT_INTERRUPTED
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     _finish(args, workdir, observer, time.perf_counter() - t0, server_opts)
     return 0
 

@@ -44,7 +44,6 @@ import math
 import os
 import pathlib
 import re
-import signal
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -53,7 +52,7 @@ from typing import Any
 from sparc_stream import demo, demo_report, netns
 from sparc_stream.config import ConfigError
 from sparc_stream.daemon_config import SimConfig
-from sparc_stream.procs import Child, ChildFailed, Group
+from sparc_stream.procs import Child, ChildFailed, Group, sigterm_interrupts
 from sparc_stream.session import ZenohConfig, loopback
 
 log = logging.getLogger(__name__)
@@ -632,13 +631,13 @@ def run_bench(args) -> int:
         print(f"sparc bench link: {len(cells)} cells, {args.task}, {args.episodes} episodes "
               f"each (seeds {args.seed}-{args.seed + args.episodes - 1}); link shaped by "
               f"{shaping}; {args.out}", flush=True)
-    previous = signal.signal(signal.SIGTERM, demo.raise_interrupt)
     try:
-        rows = [runner(cell) for cell in cells]
-        if args.bisect and not args.gather_only:
-            runner.total += args.bisect_steps * len(args.codec) * len(args.delay_ms) * len(
-                args.loss_pct)
-            bisect_rates(args, runner, rows)
+        with sigterm_interrupts():
+            rows = [runner(cell) for cell in cells]
+            if args.bisect and not args.gather_only:
+                runner.total += args.bisect_steps * len(args.codec) * len(
+                    args.delay_ms) * len(args.loss_pct)
+                bisect_rates(args, runner, rows)
     except (ChildFailed, TimeoutError) as e:
         print(f"sparc bench link failed: {e}", file=sys.stderr)
         return demo.EXIT_FAILED
@@ -646,8 +645,6 @@ def run_bench(args) -> int:
         print("sparc bench link interrupted; every child stopped (finished cells are kept)",
               file=sys.stderr)
         return demo.EXIT_INTERRUPTED
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     wall = time.perf_counter() - runner.t0
     rows = write_summary(args, cells + _bisected(args, rows, cells), wall, runner.measured)
     print()

@@ -8,11 +8,13 @@ SIGTERM to the group, SIGKILL after a timeout.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import pathlib
 import signal
 import subprocess
+import threading
 import time
 from collections.abc import Iterable, Sequence
 
@@ -129,3 +131,21 @@ class Group:
             child.terminate()
         deadline = time.monotonic() + timeout
         return {c.name: c.stop(max(0.0, deadline - time.monotonic())) for c in order}
+
+
+def raise_interrupt(signum, frame):
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+@contextlib.contextmanager
+def sigterm_interrupts():
+    """SIGTERM raises KeyboardInterrupt inside (main thread only; elsewhere a no-op), so
+    ``with`` blocks unwind and stop what they started (children, a process pool)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, raise_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -43,7 +43,6 @@ import json
 import logging
 import math
 import pathlib
-import signal
 import sys
 import time
 from typing import Any
@@ -53,7 +52,7 @@ import numpy as np
 from sparc_stream import demo, link_bench
 from sparc_stream.config import ConfigError
 from sparc_stream.faults import FaultConfig
-from sparc_stream.procs import Child, Group
+from sparc_stream.procs import Child, Group, sigterm_interrupts
 
 log = logging.getLogger(__name__)
 
@@ -631,15 +630,13 @@ def run(args) -> int:
           f"{args.control_freq:g} Hz, codec {args.codec}, faults {fault_summary(faults)} "
           f"({' and '.join(args.fault_directions)}); {args.out}", flush=True)
     failure, code = None, 0
-    previous = signal.signal(signal.SIGTERM, demo.raise_interrupt)
     try:
-        demo.supervise(ns, group, observer_cfg, workdir, watch=soak.watch)
+        with sigterm_interrupts():
+            demo.supervise(ns, group, observer_cfg, workdir, watch=soak.watch)
     except TimeoutError as e:
         failure, code = str(e), EXIT_FAILED
     except KeyboardInterrupt:
         failure, code = "interrupted", demo.EXIT_INTERRUPTED
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     report = _report(args, faults, soak, group, workdir, failure)
     write_outputs(args.out, report)
     print()

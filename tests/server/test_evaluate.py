@@ -263,6 +263,34 @@ def test_the_queued_replay_spaces_observations_in_flight_by_executed_actions():
     assert env.actions[8:31] == [*range(15), *range(108, 112), *range(208, 212)]
 
 
+class _ClosesFromTheSecond(_AskedAt):
+    """Numbered chunks whose gripper stays open in the first and closes in every later one."""
+
+    def infer(self, obs):
+        chunk = super().infer(obs)
+        chunk.actions[:, -1] = -1.0 if self.calls == 1 else 1.0
+        return chunk
+
+
+def test_the_queued_replay_looks_before_a_gripper_change_from_an_older_pose():
+    from sim_client.evaluate import run_queued_episode
+
+    env = _StepCounter()
+    policy = _ClosesFromTheSecond(env)
+    run_queued_episode(env, policy, seed=0, max_steps=32, delay=4, reanchor=False)
+    # the second chunk (asked at 12, from row 4 at 16) would close the gripper from a
+    # 4-step-old pose: the robot stops at 16, asks again at 17 and plays the third chunk,
+    # a plan of the still pose, from its row 0 at 21
+    assert policy.asked_at[:3] == [0, 12, 17]
+    assert env.actions[:21] == [0.0] * 4 + [*range(12)] + [0.0] * 5
+    assert env.actions[21:25] == [200, 201, 202, 203]
+    env = _StepCounter()
+    policy = _ClosesFromTheSecond(env)
+    run_queued_episode(env, policy, seed=0, max_steps=32, delay=4, reanchor=False,
+                       look_before_grip=False)
+    assert env.actions[16:20] == [104, 105, 106, 107]  # closes on the older plan
+
+
 def test_the_queued_replay_takes_delays_the_chunk_outlasts():
     from sim_client.evaluate import add_protocol_arguments, check_protocol
 
