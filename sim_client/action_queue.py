@@ -142,16 +142,22 @@ def in_flight_for(delay_steps: int, chunk_size: int) -> int:
 
 
 def may_send(in_flight: int, executed_since_newest: int, delay_steps: int,
-             max_in_flight: int) -> bool:
+             max_in_flight: int, looking: bool = False) -> bool:
     """Whether a robot that wants an observation answered may send one now: with none in
     flight, yes; with fewer than ``max_in_flight``, once it has executed a round trip
     (``delay_steps``) / max_in_flight actions since the newest, so answers arrive evenly.
     Stalled steps do not count: a robot standing still has nothing new to show. Spaced by
     control steps instead, the second observation went out while the robot still waited
     for its first chunk, and PickPlaceCan kept 15/30 at 200 ms extra latency with two in
-    flight (results/realtime/pickplacecan_extra200_reanchor_inflight2.json)."""
+    flight (results/realtime/pickplacecan_extra200_reanchor_inflight2.json).
+
+    A robot ``looking`` (:attr:`ActionQueue.looking`: stopped before a gripper change) sends
+    the observation of its still pose unless one taken there is in flight: the answers to
+    those sent before it stopped are dropped, so the in-flight limit does not hold it back."""
     if in_flight == 0:
         return True
+    if looking:
+        return executed_since_newest > 0
     if in_flight >= max_in_flight:
         return False
     return executed_since_newest >= max(1, math.ceil(delay_steps / max_in_flight))

@@ -161,11 +161,9 @@ class SimClient:
             else:
                 ask_at = self.delay.steps + self.cfg.delay_margin_steps
                 ask = queue is None or queue.needs_observation(ask_at)
-            looking = queue is not None and queue.looking
             if ask:
                 self._expire_in_flight(in_flight, ep)
-                if self._look_out(in_flight, ep) if looking else self._may_observe(in_flight,
-                                                                                   ep):
+                if self._may_observe(in_flight, ep, queue is not None and queue.looking):
                     pending = self._observe(ep, self._committed(queue))
                     in_flight[pending.sent.seq] = pending
             action = queue.pop() if queue is not None else None
@@ -201,16 +199,11 @@ class SimClient:
             self.metrics.count("obs_timeouts")
             del in_flight[seq]
 
-    def _may_observe(self, in_flight: dict[int, _Pending], ep: EpisodeResult) -> bool:
+    def _may_observe(self, in_flight: dict[int, _Pending], ep: EpisodeResult,
+                     looking: bool) -> bool:
         """:func:`~sim_client.action_queue.may_send` for the observations in flight."""
         since = _executed(ep) - next(reversed(in_flight.values())).executed if in_flight else 0
-        return may_send(len(in_flight), since, self.delay.steps, self.max_in_flight())
-
-    def _look_out(self, in_flight: dict[int, _Pending], ep: EpisodeResult) -> bool:
-        """Whether a robot stopped to look before a gripper change (ActionQueue.looking)
-        still has to send the observation of its still pose: the answers to those sent
-        before it stopped are dropped, so the in-flight limit does not hold it back."""
-        return not any(p.executed == _executed(ep) for p in in_flight.values())
+        return may_send(len(in_flight), since, self.delay.steps, self.max_in_flight(), looking)
 
     def max_in_flight(self) -> int:
         """``max_in_flight``, or with 0 what the measured round trip needs (one before the

@@ -243,9 +243,8 @@ def run_queued_episode(env, policy, seed: int, max_steps: int,
     while steps < max_steps:
         arrive()
         since = executed - in_flight[-1][1] if in_flight else 0
-        if (queue.looking and not (in_flight and since == 0)) or (
-                queue.needs_observation(delay + margin)
-                and may_send(len(in_flight), since, delay, max_in_flight)):
+        if (queue.looking or queue.needs_observation(delay + margin)) and may_send(
+                len(in_flight), since, delay, max_in_flight, queue.looking):
             obs = env.observe(with_images=True)
             chunk = policy.infer(streams.roundtrip(obs) if streams is not None else obs)
             infer_ms.append(chunk.timings.get("infer_ms", 0.0))

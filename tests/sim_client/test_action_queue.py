@@ -141,6 +141,8 @@ def test_observations_in_flight_are_spaced_by_executed_actions():
     assert not may_send(1, 3, 12, 3) and may_send(1, 4, 12, 3)  # 12 / 3 actions apart
     assert not may_send(3, 10, 12, 3)
     assert not may_send(1, 0, 0, 2) and may_send(1, 1, 0, 2)  # at least one action
+    # stopped to look: past the limit, unless the newest in flight shows the still pose
+    assert may_send(3, 1, 12, 3, looking=True) and not may_send(1, 0, 12, 3, looking=True)
     assert hold(1.0).tolist() == [0, 0, 0, 0, 0, 0, 1.0]
 
 
