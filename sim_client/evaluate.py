@@ -282,12 +282,12 @@ PROTOCOL_KEYS = ("execute", "max_steps", "delay", "pass_committed", "reanchor", 
 
 
 def _init_worker(policy_path: str, threads: int, codec: str | None,
-                 options: dict[str, Any], guidance: str) -> None:
+                 options: dict[str, Any], guidance: str, flow_steps: int | None) -> None:
     """A worker process of ``--workers``: its own policy, codec streams and sims."""
     import torch
 
     torch.set_num_threads(max(1, threads))
-    policy = load_eval_policy(policy_path, guidance)
+    policy = load_eval_policy(policy_path, guidance, flow_steps)
     _WORKER.update(policy=policy, envs={},
                    streams=CodecStreams(codec, options, policy.cameras) if codec else None)
 
@@ -306,13 +306,16 @@ def _worker_episode(task: str, seed: int, cfg: argparse.Namespace
     return ep, (streams.bits if streams else []), (streams.payload_bytes if streams else [])
 
 
-def load_eval_policy(path: str, guidance: str = "none"):
-    """The policy to evaluate, with inference-time RTC guidance switched on if asked."""
+def load_eval_policy(path: str, guidance: str = "none", flow_steps: int | None = None):
+    """The policy to evaluate, with inference-time RTC guidance switched on and its Euler
+    steps changed if asked (the server's ``--policy-options``)."""
     from server.policy import load_policy
     from server.serving import with_options
 
     policy = load_policy(path)
-    return with_options(policy, {"guidance": guidance}) if guidance != "none" else policy
+    options = {**({"guidance": guidance} if guidance != "none" else {}),
+               **({"flow_steps": flow_steps} if flow_steps is not None else {})}
+    return with_options(policy, options) if options else policy
 
 
 def _indexed_episode(task: str, cfg: argparse.Namespace, index: int
@@ -340,7 +343,8 @@ def _parallel_episodes(task: str, cfg: argparse.Namespace,
     done: dict[int, tuple] = {}
     with sigterm_interrupts(), ctx.Pool(cfg.workers, initializer=_init_worker,
                                          initargs=(str(cfg.policy), cfg.threads, codec,
-                                                   options, cfg.guidance)) as pool:
+                                                   options, cfg.guidance,
+                                                   cfg.flow_steps)) as pool:
         results = pool.imap_unordered(functools.partial(_indexed_episode, task, protocol),
                                       range(cfg.episodes))
         bar = tqdm(results, total=cfg.episodes, desc=f"eval {task}", unit="ep",
@@ -454,6 +458,8 @@ def add_protocol_arguments(parser: argparse.ArgumentParser, episodes: int = 50,
     parser.add_argument("--guidance", choices=("none", "rtc"), default="none",
                         help="with --delay: rtc steers a policy trained without delays towards "
                              "its committed actions and previous chunk (inference-time RTC)")
+    parser.add_argument("--flow-steps", type=int, default=None,
+                        help="Euler steps of a flow policy's sampling (default: its manifest's)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for inference")
     parser.add_argument("--workers", type=int, default=workers,
                         help="episodes in parallel over this many processes (each with "
@@ -526,7 +532,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     tasks = _tasks(args.task)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    policy = load_eval_policy(args.policy, args.guidance)
+    policy = load_eval_policy(args.policy, args.guidance, args.flow_steps)
     check_protocol(args, policy)
     options = parse_codec_options(args.codec_option)
     streams = CodecStreams(args.codec, options, policy.cameras) if args.codec else None
@@ -542,6 +548,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         "guidance": args.guidance, "reanchor": args.reanchor, "slowdown": args.slowdown,
         **({"queue": True, "max_in_flight": args.max_in_flight,
             "look_before_grip": args.look_before_grip} if args.queue else {}),
+        "flow_steps": getattr(getattr(policy, "config", None), "flow_steps", None),
         "wall_s": round(time.perf_counter() - t0, 1),
         "argv": [pathlib.Path(sys.argv[0]).name, *sys.argv[1:]],
         "tasks": results,

@@ -68,6 +68,7 @@ def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str,
             "max_steps": args.max_steps,
             **({"reanchor": args.reanchor} if args.delay else {}),
             **({"slowdown": args.slowdown} if args.slowdown != 1.0 else {}),
+            **({"flow_steps": args.flow_steps} if getattr(args, "flow_steps", None) else {}),
             **({"queue": True, "max_in_flight": args.max_in_flight,
                 "look_before_grip": args.look_before_grip} if args.queue else {})}
 
@@ -176,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
     for spec in specs:
         parse_codec(spec)
     torch.set_num_threads(max(1, args.threads))
-    policy = load_eval_policy(args.policy, args.guidance)
+    policy = load_eval_policy(args.policy, args.guidance, args.flow_steps)
     check_protocol(args, policy)
     args.out.mkdir(parents=True, exist_ok=True)
     t0, measured = time.perf_counter(), 0

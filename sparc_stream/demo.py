@@ -114,6 +114,9 @@ def add_realtime_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--guidance", choices=("none", "rtc"), default="none",
                    help="realtime: rtc steers a policy trained without delays towards the "
                         "committed actions the robot sends (inference-time RTC)")
+    p.add_argument("--flow-steps", type=int, default=None,
+                   help="Euler steps of the server's flow policy per answer (default: its "
+                        "manifest's); fewer answer sooner")
     p.add_argument("--reanchor", action=argparse.BooleanOptionalAction,
                    default=SimConfig().reanchor,
                    help="realtime: shift each arriving chunk by the pose its rows for the "
@@ -180,6 +183,12 @@ def _batch(args) -> list[str]:
     return ["--batch-cameras"] if args.batch_cameras else []
 
 
+def _policy_options(args) -> list[str]:
+    options = [*([f"guidance={args.guidance}"] if args.guidance != "none" else []),
+               *([f"flow_steps={args.flow_steps}"] if args.flow_steps is not None else [])]
+    return ["--policy-options", *options] if options else []
+
+
 def _kv(options: dict[str, str]) -> list[str]:
     return ["--codec-options", *(f"{k}={v}" for k, v in options.items())] if options else []
 
@@ -214,8 +223,7 @@ def child_argvs(args, eps: dict[str, str], workdir: pathlib.Path, zconf: pathlib
     return {
         "server": [*base, "server", *common, *codec, *_kv(server_opts),
                    *(["--policy-path", args.policy_path] if args.policy_path else []),
-                   *(["--policy-options", f"guidance={args.guidance}"]
-                     if args.guidance != "none" else []),
+                   *_policy_options(args),
                    "--threads", str(args.threads), *_batch(args),
                    *(["--rerun", str(workdir / "server.rrd")] if args.rerun else []),
                    *_zenoh(eps["server"], links["server"], zconf)],
@@ -378,7 +386,7 @@ def _report(args, workdir: pathlib.Path, observer, wall: float) -> dict[str, Any
     return {"title": title, "summary": summary, "codec": {**info, "name": args.codec,
             "options": args.codec_option}, "wall_s": round(wall, 1), "workdir": str(workdir),
             "policy": args.policy_path or "server/zoo/default_policy.safetensors",
-            "guidance": args.guidance,
+            "guidance": args.guidance, "flow_steps": args.flow_steps,
             "telemetry": observer.telemetry(), "argv": sys.argv,
             "sim": {k: v for k, v in sim.items() if k != "observations"}}
 

@@ -152,6 +152,7 @@ def cell_key(args, cell: Cell) -> dict[str, Any]:
             **({"max_in_flight": args.max_in_flight}
                if cell.run_mode == "realtime" and args.max_in_flight != 1 else {}),
             **({"guidance": args.guidance} if args.guidance != "none" else {}),
+            **({"flow_steps": args.flow_steps} if args.flow_steps is not None else {}),
             **({"chunk_size_threshold": args.chunk_size_threshold}
                if args.chunk_size_threshold != SimConfig().chunk_size_threshold else {}),
             # cells measured before re-anchoring existed ran without it: measured again
@@ -231,7 +232,8 @@ def daemon_namespace(args, run_mode: str, codec: str, weights: str) -> argparse.
         task=args.task, episodes=args.episodes, seed=args.seed, run_mode=run_mode,
         control_freq=args.control_freq, aggregation=args.aggregation, extra_latency_ms=0.0,
         extra_jitter_ms=0.0, committed=args.committed, max_in_flight=args.max_in_flight,
-        guidance=args.guidance, hold_for_answer=False, batch_cameras=False,
+        guidance=args.guidance, flow_steps=args.flow_steps, hold_for_answer=False,
+        batch_cameras=False,
         reanchor=args.reanchor, look_before_grip=args.look_before_grip,
         chunk_size_threshold=args.chunk_size_threshold,
         codec=codec, codec_weights=weights,

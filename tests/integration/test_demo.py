@@ -212,20 +212,21 @@ def test_the_demo_runs_end_to_end_with_the_shipped_weights(tmp_path):
 
 
 def test_real_time_options_reach_the_daemon_that_acts_on_them(tmp_path):
-    """Guidance goes to the server as a policy option, observations in flight and the
-    emulated latency to the sim, camera batching to edge and server; left at their
-    defaults, nothing extra is passed."""
+    """Guidance and the flow steps go to the server as policy options, observations in
+    flight and the emulated latency to the sim, camera batching to edge and server; left
+    at their defaults, nothing extra is passed."""
     import argparse
 
     parser = argparse.ArgumentParser()
     demo.add_arguments(parser)
-    args = parser.parse_args(["--run-mode", "realtime", "--guidance", "rtc",
+    args = parser.parse_args(["--run-mode", "realtime", "--guidance", "rtc", "--flow-steps", "5",
                               "--max-in-flight", "3", "--extra-latency-ms", "400",
                               "--batch-cameras"])
     eps = {r: f"tcp/127.0.0.1:{7000 + i}" for i, r in enumerate(("observer", *demo.ROLES))}
     argv = demo.child_argvs(args, eps, tmp_path, tmp_path / "z.json5", {}, {})
     server, sim = argv["server"], argv["sim"]
-    assert server[server.index("--policy-options") + 1] == "guidance=rtc"
+    at = server.index("--policy-options")
+    assert server[at + 1:at + 3] == ["guidance=rtc", "flow_steps=5"]
     assert sim[sim.index("--max-in-flight") + 1] == "3"
     assert sim[sim.index("--extra-latency-ms") + 1] == "400.0"
     assert "--batch-cameras" in server and "--batch-cameras" in argv["edge"]

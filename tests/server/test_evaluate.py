@@ -16,6 +16,7 @@ from sim_client.evaluate import (
     EvalError,
     add_arguments,
     format_table,
+    load_eval_policy,
     parse_codec_options,
     wilson_interval,
 )
@@ -305,3 +306,24 @@ def test_the_queued_replay_takes_delays_the_chunk_outlasts():
         check_protocol(parser.parse_args(["--queue", "--max-in-flight", "-1"]), policy)
     with pytest.raises(EvalError, match="no --slowdown"):
         check_protocol(parser.parse_args(["--queue", "--guidance", "rtc"]), policy)
+
+
+def test_eval_takes_the_flow_steps_it_is_given_and_refuses_none(tmp_path):
+    """`sparc eval --flow-steps N` samples with N Euler steps (the server's
+    ``--policy-options flow_steps=N``); a count that integrates nothing is refused."""
+    from sparc_stream.config import ConfigError
+
+    torch.manual_seed(0)
+    path = save_policy(FlowPolicy(tiny_config(flow_steps=4)), tmp_path / "p.safetensors")
+    assert load_eval_policy(str(path)).config.flow_steps == 4
+    fewer = load_eval_policy(str(path), flow_steps=2)
+    assert fewer.config.flow_steps == 2
+    calls = []
+    fewer.velocity = lambda *a, _v=fewer.velocity: calls.append(1) or _v(*a)
+    cfg = fewer.config
+    images = torch.rand(1, len(cfg.cameras), 3, cfg.image_size, cfg.image_size)
+    fewer.sample(images, torch.zeros(1, cfg.state_dim),
+                 torch.zeros(1, cfg.max_instruction_tokens, dtype=torch.long))
+    assert len(calls) == 2
+    with pytest.raises(ConfigError, match="flow_steps"):
+        load_eval_policy(str(path), flow_steps=0)
