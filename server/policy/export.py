@@ -7,12 +7,15 @@ writes ``default_policy.safetensors`` and ``default_policy.json``: the manifest 
 the loader's sidecar (config, normalization, weights hash) plus what the
 training run and ``sparc eval`` recorded — data files, demo seeds, steps, wall
 time, the success table. Nothing in it is typed by hand: the eval report is
-refused unless it was measured on exactly these weights.
+refused unless it was measured on exactly these weights, with the Euler steps
+the manifest ships (``--flow-steps`` changes them; a shipped manifest given as
+``--checkpoint`` keeps its training record).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import pathlib
@@ -35,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "server/zoo/default_policy"), help="output stem (.safetensors and .json are added)")
     parser.add_argument("--note", action="append", default=[],
                         help="a line of free text for the manifest (repeatable)")
+    parser.add_argument("--flow-steps", type=int, default=None,
+                        help="Euler steps the shipped policy samples with (default: the "
+                             "checkpoint's); every --eval report must have used them")
 
 
 def _evaluation(report: dict[str, Any], source: pathlib.Path) -> dict[str, Any]:
@@ -50,20 +56,33 @@ def _evaluation(report: dict[str, Any], source: pathlib.Path) -> dict[str, Any]:
 
 
 def manifest_extras(checkpoint: pathlib.Path, reports: list[pathlib.Path],
-                    weights_hash: str, notes: list[str]) -> dict[str, Any]:
+                    weights_hash: str, notes: list[str],
+                    flow_steps: int | None = None) -> dict[str, Any]:
+    """The manifest beside the loader's sidecar. ``flow_steps``: the Euler steps shipped;
+    a report that records none was measured with the checkpoint's."""
     record = read_sidecar(checkpoint)
-    train = record.get("train", {})
+    checkpoint_steps = record.get("config", {}).get("flow_steps")
     evaluations = []
     for path in reports:
         report = json.loads(path.read_text())
         if report.get("weights_hash") != weights_hash:
             raise CheckpointError(f"{path} was measured on weights {report.get('weights_hash')!r}"
                                   f", not this checkpoint's {weights_hash!r}")
+        measured = report.get("flow_steps") or checkpoint_steps
+        if flow_steps is not None and measured != flow_steps:
+            raise CheckpointError(f"{path} was measured with {measured} Euler steps, the "
+                                  f"manifest ships {flow_steps}")
         evaluations.append(_evaluation(report, path))
+    if "training" in record:  # a shipped manifest: its training record goes on
+        training, source = record["training"], record.get("source_checkpoint", str(checkpoint))
+    else:
+        train = record.get("train", {})
+        training = {k: train.get(k) for k in ("step", "total_steps", "wall_s", "loss", "torch",
+                                              "threads", "args")}
+        source = str(checkpoint)
     return {
-        "source_checkpoint": str(checkpoint),
-        "training": {k: train.get(k) for k in ("step", "total_steps", "wall_s", "loss", "torch",
-                                                "threads", "args")},
+        "source_checkpoint": source,
+        "training": training,
         "data": record.get("data"),
         "evaluation": evaluations,
         "notes": notes,
@@ -73,7 +92,15 @@ def manifest_extras(checkpoint: pathlib.Path, reports: list[pathlib.Path],
 def run(args: argparse.Namespace) -> int:
     checkpoint = resolve(args.checkpoint)
     policy = load_policy(checkpoint)
-    extras = manifest_extras(checkpoint, args.eval, policy.weights_hash, args.note)
+    if args.flow_steps is not None:
+        try:
+            config = dataclasses.replace(policy.config, flow_steps=args.flow_steps)
+            config.validate()
+        except ValueError as e:
+            raise CheckpointError(f"--flow-steps {args.flow_steps}: {e}") from e
+        policy.config = config
+    extras = manifest_extras(checkpoint, args.eval, policy.weights_hash, args.note,
+                             args.flow_steps)
     out = args.out.with_suffix(".safetensors") if args.out.suffix != ".safetensors" else args.out
     path = save_policy(policy, out, extras)
     size = path.stat().st_size

@@ -112,3 +112,32 @@ def test_temporal_models_are_named_after_their_ladder():
     assert family("sparc", {"weights": names["perceptual-q2"]}) == "perceptual-temporal"
     # a composed backbone point belongs to the temporal ladder, as the bare prior does
     assert family("sparc", {"weights": names["hyperprior-q2"]}) == "temporal"
+
+
+def test_export_ships_the_flow_steps_its_reports_measured(demo_file, tmp_path):
+    """`--flow-steps` changes the Euler steps the shipped manifest samples with; a report
+    measured with other steps is refused, and re-exporting the shipped file keeps its
+    training record."""
+    out = tmp_path / "run"
+    assert main(["train", "policy", "--data", str(demo_file), "--out", str(out), *TINY,
+                 "--steps", "2"]) == 0
+    trained = load_policy(out)
+    zoo = tmp_path / "zoo" / "default_policy"
+    assert main(["export", "policy", "--checkpoint", str(out), "--out", str(zoo)]) == 0
+    trained_steps = trained.config.flow_steps
+    fewer = trained_steps - 1
+    old, new = tmp_path / "old.json", tmp_path / "new.json"
+    old.write_text(json.dumps(_report(trained.weights_hash)))  # no flow_steps: the trained
+    new.write_text(json.dumps({**_report(trained.weights_hash), "flow_steps": fewer}))
+    from server.policy.base import CheckpointError
+
+    shipped = zoo.with_suffix(".safetensors")
+    with pytest.raises(CheckpointError, match=f"measured with {trained_steps} Euler steps"):
+        main(["export", "policy", "--checkpoint", str(shipped), "--eval", str(old),
+              "--flow-steps", str(fewer), "--out", str(zoo)])
+    assert main(["export", "policy", "--checkpoint", str(shipped), "--eval", str(new),
+                 "--flow-steps", str(fewer), "--out", str(zoo)]) == 0
+    assert load_policy(shipped).config.flow_steps == fewer
+    manifest = json.loads(zoo.with_suffix(".json").read_text())
+    assert manifest["training"]["step"] == 2 and manifest["source_checkpoint"] != str(shipped)
+    assert manifest["data"]["files"] == [str(demo_file)]
