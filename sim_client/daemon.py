@@ -151,9 +151,13 @@ class SimClient:
                     queue = self._new_queue(len(msg.actions))
                     queue.next_step = ep.steps
                 before = queue.dropped
-                queue.add_answer(self._rows(msg.actions), _executed(ep) - pending.executed)
+                self.records[-1]["kept"] = queue.add_answer(  # the record _accept just made
+                    self._rows(msg.actions), _executed(ep) - pending.executed)
                 ep.dropped_actions += queue.dropped - before
                 self.metrics.drop("actions", queue.dropped - before)
+                if queue.unlooked > ep.unlooked:
+                    self.metrics.count("unlooked_answers", queue.unlooked - ep.unlooked)
+                    ep.unlooked = queue.unlooked
                 for seq in [s for s in in_flight if s <= msg.obs_seq]:  # answered, or passed
                     del in_flight[seq]
             if self.cfg.hold_for_answer:

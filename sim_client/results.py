@@ -31,6 +31,7 @@ class EpisodeResult:
     server_drops: int = 0  # observations in flight the server said it gave up on (re-observed)
     overruns: int = 0  # realtime ticks that ran longer than the control period
     looks: int = 0  # stops to observe before a gripper change (look_before_grip)
+    unlooked: int = 0  # answers dropped while looking: planned from an older pose
     interrupted: bool = False  # stopped (SIGINT/SIGTERM) before success or the horizon
     roundtrip_ms: list[float] = field(default_factory=list)
     wall_s: float = 0.0

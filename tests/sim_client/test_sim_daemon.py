@@ -355,6 +355,24 @@ def test_holding_for_the_answer_runs_locksteps_rows_on_the_wall_clock(env, tmp_p
 
 
 @pytest.mark.sim
+def test_answers_planned_before_the_robot_stopped_to_look_are_dropped_and_counted(env,
+                                                                                   tmp_path):
+    """Two in flight: when the robot stops before closing, the other observation it sent
+    while moving is still unanswered; its answer arrives while it looks, keeps nothing, and
+    the episode counts it (``unlooked``) beside its looks."""
+    rc, report, _, _ = run_sim(env, tmp_path, chunk=8, horizon=40, control_freq=20.0,
+                               extra_latency_ms=200.0, obs_timeout_s=5.0, close_from=1,
+                               max_in_flight=2, look_before_grip=True)
+    assert rc == 0
+    (ep,) = report["episodes"]
+    records = report["observations"]
+    dropped = [r for r in records if r["kept"] == 0 and r["executed_since"] > 0]
+    assert ep["looks"] >= 1 and ep["unlooked"] >= 1
+    assert ep["unlooked"] == len(dropped)
+    assert all(r["kept"] > 0 for r in records if r["executed_since"] == 0)
+
+
+@pytest.mark.sim
 def test_realtime_looks_before_a_gripper_change_planned_from_an_older_pose(env, tmp_path):
     """The first chunk keeps the gripper open, every later one closes it. The second
     answers an observation the robot has moved on from: it stops before closing, observes
