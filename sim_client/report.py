@@ -492,8 +492,8 @@ class Report:
                 continue
             sources.append(self.load(rel))
         head = ["file", "task", "mode", "control Hz", "aggregation", "extra ms", "committed",
-                "in flight", "re-anchored", "looks", "guidance", "policy", "codec model",
-                "success", "Wilson 95 %", "mean bpp", "end-to-end p50 ms", "stalls"]
+                "in flight", "re-anchored", "looks", "guidance", "policy", "flow steps",
+                "codec model", "success", "Wilson 95 %", "mean bpp", "end-to-end p50 ms", "stalls"]
         if not rows:
             return notes
         return [Table(head, rows), *notes, self.commands(sources)]
@@ -522,7 +522,7 @@ class Report:
                 (src.opt("sim", "extra_latency_ms", fmt="g"),), (src.opt("sim", "committed"),),
                 (src.opt("sim", "max_in_flight"),), (src.opt("sim", "reanchor"),),
                 (src.opt("sim", "look_before_grip"),), (src.opt("guidance"),),
-                (src.opt("policy"),), (src.opt("codec", "model"),),
+                (src.opt("policy"),), (src.opt("flow_steps"),), (src.opt("codec", "model"),),
                 (src.fig("summary", "successes"), "/", src.fig("summary", "episodes")),
                 (lo, "–", hi), (src.opt("summary", "bpp", "mean", fmt=".4f"),),
                 (src.opt("summary", "latency_ms", "end-to-end", "p50", fmt=".0f"),),

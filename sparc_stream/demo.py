@@ -183,6 +183,22 @@ def _batch(args) -> list[str]:
     return ["--batch-cameras"] if args.batch_cameras else []
 
 
+def served_flow_steps(args) -> int | None:
+    """The Euler steps the server's flow policy samples with: ``--flow-steps``, else its
+    manifest's (None for a policy without one)."""
+    if args.flow_steps is not None:
+        return args.flow_steps
+    from server import DEFAULT_POLICY
+    from server.policy.base import CheckpointError
+    from server.policy.checkpoint import read_sidecar, resolve
+
+    try:
+        record = read_sidecar(resolve(pathlib.Path(args.policy_path or DEFAULT_POLICY)))
+    except CheckpointError:
+        return None
+    return record.get("config", {}).get("flow_steps")
+
+
 def _policy_options(args) -> list[str]:
     options = [*([f"guidance={args.guidance}"] if args.guidance != "none" else []),
                *([f"flow_steps={args.flow_steps}"] if args.flow_steps is not None else [])]
@@ -386,7 +402,7 @@ def _report(args, workdir: pathlib.Path, observer, wall: float) -> dict[str, Any
     return {"title": title, "summary": summary, "codec": {**info, "name": args.codec,
             "options": args.codec_option}, "wall_s": round(wall, 1), "workdir": str(workdir),
             "policy": args.policy_path or "server/zoo/default_policy.safetensors",
-            "guidance": args.guidance, "flow_steps": args.flow_steps,
+            "guidance": args.guidance, "flow_steps": served_flow_steps(args),
             "telemetry": observer.telemetry(), "argv": sys.argv,
             "sim": {k: v for k, v in sim.items() if k != "observations"}}
 

@@ -232,4 +232,8 @@ def test_real_time_options_reach_the_daemon_that_acts_on_them(tmp_path):
     assert "--batch-cameras" in server and "--batch-cameras" in argv["edge"]
     plain = demo.child_argvs(parser.parse_args([]), eps, tmp_path, tmp_path / "z.json5", {}, {})
     assert "--policy-options" not in plain["server"]
+    # what the report records: the steps asked for, else those of the policy's manifest
+    shipped = json.loads(SHIPPED_POLICY.with_suffix(".json").read_text())
+    assert demo.served_flow_steps(args) == 5
+    assert demo.served_flow_steps(parser.parse_args([])) == shipped["config"]["flow_steps"]
     assert "--batch-cameras" not in plain["server"] + plain["edge"]
