@@ -12,7 +12,8 @@ actions (`sparc eval --reanchor`; reports without the key predate it), and
 ``slowed xS`` when each chunk ran S times slower (`sparc eval --slowdown`), ``queued, N
 in flight`` for the real-time robot's queue on a step clock (`sparc eval --queue`; ``looks
 before gripping`` with `--look-before-grip`), ``on C
-frames`` when every frame went through codec C (`sparc eval --codec`). Every
+frames`` when every frame went through codec C (`sparc eval --codec`), ``N flow steps``
+where the report records the policy's Euler steps (`sparc eval --flow-steps`). Every
 figure comes from the reports; the table says which file.
 """
 
@@ -32,6 +33,8 @@ def method(report: dict) -> str:
             suffix += ", looks before gripping"
     if report.get("codec"):  # frames through a codec, not raw
         suffix += f" on {report['codec']['name']} frames"
+    if report.get("flow_steps"):  # reports from before `--flow-steps` do not say
+        suffix += f", {report['flow_steps']} flow steps"
     if not report.get("delay"):
         return "lockstep" + suffix
     if report.get("guidance") == "rtc":

@@ -477,6 +477,9 @@ class Report:
         blocks += ["### The real-time queue on a step clock (`sparc eval --delay D --queue`, "
                    "each answer D steps late; success k/n [Wilson 95 %, in %])"]
         blocks += self.guarded(lambda: self.rtc_table("queue/*.json"))
+        blocks += ["### Euler steps of the flow policy (`sparc eval --flow-steps`, lockstep; "
+                   "success k/n [Wilson 95 %, in %])"]
+        blocks += self.guarded(lambda: self.rtc_table("flow_steps/*.json"))
         return blocks
 
     def demo_table(self) -> list[str | Table]:

@@ -53,3 +53,19 @@ def test_queued_replays_say_how_many_were_in_flight(tmp_path):
     looking = {**queued, "look_before_grip": True}
     assert method(looking) == "naive re-anchored queued, 2 in flight, looks before gripping"
     assert method({**queued, "look_before_grip": False}) == method(queued)
+
+
+def test_reports_with_other_flow_steps_get_their_own_column(tmp_path):
+    plain = json.loads(_report(tmp_path / "a.json", 0, False, "none", 9).read_text())
+    assert method({**plain, "flow_steps": 5}) == "lockstep, 5 flow steps"
+    assert method({**plain, "flow_steps": None}) == "lockstep"  # files from before the key
+    paths = []
+    for steps, k in ((5, 8), (10, 7)):
+        path = tmp_path / f"f{steps}.json"
+        path.write_text(json.dumps({**plain, "flow_steps": steps,
+                                    "tasks": {"lift": {**plain["tasks"]["lift"],
+                                                       "successes": k}}}))
+        paths.append(path)
+    lines = table(paths).splitlines()
+    assert "lockstep, 10 flow steps" in lines[0] and "lockstep, 5 flow steps" in lines[0]
+    assert lines[2].count("/10") == 2
