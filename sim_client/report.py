@@ -496,7 +496,8 @@ class Report:
             sources.append(self.load(rel))
         head = ["file", "task", "mode", "control Hz", "aggregation", "extra ms", "committed",
                 "in flight", "re-anchored", "looks", "guidance", "policy", "flow steps",
-                "codec model", "success", "Wilson 95 %", "mean bpp", "end-to-end p50 ms", "stalls"]
+                "codec model", "success", "Wilson 95 %", "mean bpp", "end-to-end p50 ms",
+                "answer delay p50 steps", "stalls"]
         if not rows:
             return notes
         return [Table(head, rows), *notes, self.commands(sources)]
@@ -529,6 +530,7 @@ class Report:
                 (src.fig("summary", "successes"), "/", src.fig("summary", "episodes")),
                 (lo, "–", hi), (src.opt("summary", "bpp", "mean", fmt=".4f"),),
                 (src.opt("summary", "latency_ms", "end-to-end", "p50", fmt=".0f"),),
+                (src.opt("summary", "answer_delay_steps", "p50", fmt=".0f"),),
                 (src.opt("summary", "stalls"),)]
 
     def rtc_table(self, pattern: str = "rtc/*.json") -> list[str | Table]:

@@ -95,6 +95,10 @@ def summarize(sim: dict[str, Any], cameras: tuple[str, ...], height: int,
         "wire_bytes_per_obs": percentiles(wire_bytes),
         "payload_bytes_per_obs": percentiles(payload),
         "raw_bytes_per_obs": percentiles([r["raw_bytes"] for r in records]),
+        # control steps from an observation to its answer: the delay `sparc eval --queue
+        # --delay D` replays (records from before the sim wrote late_steps have none)
+        "answer_delay_steps": percentiles([r["late_steps"] for r in records
+                                           if "late_steps" in r]),
         "latency_ms": {s: percentiles(v) for s, v in stage_samples(records, cameras).items()},
     }
 
@@ -108,6 +112,7 @@ def format_table(summary: dict[str, Any], title: str) -> str:
     rate = s["success_rate"]
     lo, hi = s["wilson95"]
     bpp, wire_b, raw = s["bpp"], s["wire_bytes_per_obs"], s["raw_bytes_per_obs"]
+    late = s.get("answer_delay_steps") or percentiles([])
     lines = [
         title,
         "",
@@ -120,6 +125,8 @@ def format_table(summary: dict[str, Any], title: str) -> str:
         f"(frames + obs; raw frames to the edge: {_f(raw['mean'], '.0f')})",
         f"  steps / stalls      {s['steps']} / {s['stalls']}   observations {s['observations']}, "
         f"chunks {s['chunks']}, timeouts {s['timeouts']}",
+        f"  answer delay        {_f(late['p50'], '.0f')} control steps p50, "
+        f"{_f(late['p95'], '.0f')} p95 (observation to its answer)",
         "",
         f"  {'stage':<12}{'p50 ms':>10}{'p95 ms':>10}{'n':>7}",
         f"  {'-' * 39}",

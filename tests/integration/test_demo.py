@@ -131,6 +131,7 @@ def test_codec_options_go_to_the_side_that_takes_them():
 def test_summary_adds_up_the_cameras():
     cams = ("a", "b")
     rec = {"seq": 1, "capture_ms": 10.0, "e2e_ms": 100.0, "obs_bytes": 200, "raw_bytes": 9,
+           "late_steps": 5,
            "server": {"encode_ms.a": 5.0, "encode_ms.b": 7.0, "decode_ms.a": 1.0,
                       "decode_ms.b": 2.0, "network_ms.a": 0.5, "network_ms.b": 1.5,
                       "policy_ms": 30.0, "latent_bytes.a": 64, "latent_bytes.b": 128,
@@ -145,8 +146,10 @@ def test_summary_adds_up_the_cameras():
     assert lat["network"]["p50"] == 1.0 and lat["policy"]["p50"] == 30.0
     assert s["bpp"]["mean"] == pytest.approx((64 + 128) * 8 / (32 * 32) / 2)
     assert s["wire_bytes_per_obs"]["mean"] == 900 and s["success_rate"] == 1.0
+    assert s["answer_delay_steps"]["p50"] == 5
     table = demo_report.format_table(s, "t")
     assert "end-to-end" in table and "1/1" in table
+    assert "answer delay        5 control steps p50" in table
 
 
 SWEEP = ROOT / "results" / "sweep_shipped"
