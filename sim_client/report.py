@@ -497,7 +497,7 @@ class Report:
         head = ["file", "task", "mode", "control Hz", "aggregation", "extra ms", "committed",
                 "in flight", "re-anchored", "looks", "guidance", "policy", "flow steps",
                 "codec model", "success", "Wilson 95 %", "mean bpp", "end-to-end p50 ms",
-                "answer delay p50 steps", "stalls"]
+                "answer delay p50 steps", "sim speed", "stalls"]
         if not rows:
             return notes
         return [Table(head, rows), *notes, self.commands(sources)]
@@ -531,6 +531,7 @@ class Report:
                 (lo, "–", hi), (src.opt("summary", "bpp", "mean", fmt=".4f"),),
                 (src.opt("summary", "latency_ms", "end-to-end", "p50", fmt=".0f"),),
                 (src.opt("summary", "answer_delay_steps", "p50", fmt=".0f"),),
+                (src.opt("summary", "sim_speed", fmt=".2f"),),
                 (src.opt("summary", "stalls"),)]
 
     def rtc_table(self, pattern: str = "rtc/*.json") -> list[str | Table]:

@@ -67,6 +67,15 @@ def percentiles(values: list[float]) -> dict[str, float | None]:
     return {"n": int(a.size), "p50": float(p50), "p95": float(p95), "mean": float(a.mean())}
 
 
+def sim_speed(episodes: list[dict[str, Any]], control_freq: float) -> float:
+    """Control steps run per wall-clock second, as a fraction of ``control_freq``: under 1
+    the real-time loop fell behind and dropped ticks (overruns of more than one period),
+    so the robot's world ran in partial slow motion and its answers came fewer steps late
+    than the wall clock says."""
+    wall = sum(e["wall_s"] for e in episodes)
+    return sum(e["steps"] for e in episodes) / wall / control_freq
+
+
 def summarize(sim: dict[str, Any], cameras: tuple[str, ...], height: int,
               width: int) -> dict[str, Any]:
     """The demo's figures from the sim's results JSON."""
@@ -83,6 +92,7 @@ def summarize(sim: dict[str, Any], cameras: tuple[str, ...], height: int,
             wire_bytes.append(sum(frames) + r["obs_bytes"])
             payload.append(sum(_per_camera(server, "payload_bytes", cameras)))
     lo, hi = wilson_interval(k, n)
+    wall = sum(e.get("wall_s", 0.0) for e in episodes)
     return {
         "episodes": n, "successes": k, "success_rate": k / n if n else None,
         "wilson95": [lo, hi], "seeds": [e["seed"] for e in episodes],
@@ -99,6 +109,8 @@ def summarize(sim: dict[str, Any], cameras: tuple[str, ...], height: int,
         # --delay D` replays (records from before the sim wrote late_steps have none)
         "answer_delay_steps": percentiles([r["late_steps"] for r in records
                                            if "late_steps" in r]),
+        **({"sim_speed": sim_speed(episodes, sim["control_freq"])}
+           if sim.get("run_mode") == "realtime" and wall > 0 else {}),
         "latency_ms": {s: percentiles(v) for s, v in stage_samples(records, cameras).items()},
     }
 
@@ -126,7 +138,8 @@ def format_table(summary: dict[str, Any], title: str) -> str:
         f"  steps / stalls      {s['steps']} / {s['stalls']}   observations {s['observations']}, "
         f"chunks {s['chunks']}, timeouts {s['timeouts']}",
         f"  answer delay        {_f(late['p50'], '.0f')} control steps p50, "
-        f"{_f(late['p95'], '.0f')} p95 (observation to its answer)",
+        f"{_f(late['p95'], '.0f')} p95 (observation to its answer)"
+        + (f"; the sim ran at {s['sim_speed']:.2f} x real time" if "sim_speed" in s else ""),
         "",
         f"  {'stage':<12}{'p50 ms':>10}{'p95 ms':>10}{'n':>7}",
         f"  {'-' * 39}",

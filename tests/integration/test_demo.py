@@ -147,9 +147,16 @@ def test_summary_adds_up_the_cameras():
     assert s["bpp"]["mean"] == pytest.approx((64 + 128) * 8 / (32 * 32) / 2)
     assert s["wire_bytes_per_obs"]["mean"] == 900 and s["success_rate"] == 1.0
     assert s["answer_delay_steps"]["p50"] == 5
+    assert "sim_speed" not in s  # lockstep: no wall clock to keep up with
     table = demo_report.format_table(s, "t")
     assert "end-to-end" in table and "1/1" in table
     assert "answer delay        5 control steps p50" in table
+    # 50 steps in 3.125 s at 20 Hz: the loop kept 0.8 of real time
+    realtime = {**sim, "run_mode": "realtime", "control_freq": 20.0,
+                "episodes": [{**sim["episodes"][0], "wall_s": 3.125}]}
+    s = demo_report.summarize(realtime, cams, 32, 32)
+    assert s["sim_speed"] == pytest.approx(0.8)
+    assert "the sim ran at 0.80 x real time" in demo_report.format_table(s, "t")
 
 
 SWEEP = ROOT / "results" / "sweep_shipped"
