@@ -28,6 +28,7 @@ from typing import Any
 
 from codec.streams import CodecOptionError, parse_spec
 from codec.streams import family as codec_family
+from server import FLOW_STEPS_BEFORE_THE_KEY
 from sim_client.evaluate import (
     EvalError,
     _tasks,
@@ -58,9 +59,10 @@ def slug(spec: str) -> str:
 
 
 def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str,
-              codec_hash: str) -> dict[str, Any]:
+              codec_hash: str, flow_steps: int | None = None) -> dict[str, Any]:
     """What a cell was measured with: a cell whose key differs is measured again (the
-    codec's weights hash too: ``sparc`` is an alias that can move along its ladder)."""
+    codec's weights hash too: ``sparc`` is an alias that can move along its ladder, and
+    the policy's Euler steps, ``flow_steps``, whether asked for or its manifest's)."""
     return {"codec": spec, "codec_weights_hash": codec_hash,
             "policy_weights_hash": policy_hash, "seed": args.seed,
             "episodes": args.episodes, "execute": args.execute, "delay": args.delay,
@@ -68,7 +70,8 @@ def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str,
             "max_steps": args.max_steps,
             **({"reanchor": args.reanchor} if args.delay else {}),
             **({"slowdown": args.slowdown} if args.slowdown != 1.0 else {}),
-            **({"flow_steps": args.flow_steps} if getattr(args, "flow_steps", None) else {}),
+            **({"flow_steps": flow_steps}
+               if flow_steps not in (None, FLOW_STEPS_BEFORE_THE_KEY) else {}),
             **({"queue": True, "max_in_flight": args.max_in_flight,
                 "look_before_grip": args.look_before_grip} if args.queue else {})}
 
@@ -187,7 +190,8 @@ def run(args: argparse.Namespace) -> int:
             if args.gather_only:
                 continue
             streams, codec_hash = open_streams(spec, tuple(policy.cameras))
-            key = _cell_key(args, policy.weights_hash, spec, codec_hash)
+            key = _cell_key(args, policy.weights_hash, spec, codec_hash,
+                            getattr(getattr(policy, "config", None), "flow_steps", None))
             if path.exists() and json.loads(path.read_text()).get("key") == key:
                 log.info("cell %s / %s: done before, kept", spec, task)
                 continue

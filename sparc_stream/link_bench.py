@@ -49,6 +49,7 @@ import time
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from server import FLOW_STEPS_BEFORE_THE_KEY
 from sparc_stream import demo, demo_report, netns
 from sparc_stream.config import ConfigError
 from sparc_stream.daemon_config import SimConfig
@@ -152,7 +153,9 @@ def cell_key(args, cell: Cell) -> dict[str, Any]:
             **({"max_in_flight": args.max_in_flight}
                if cell.run_mode == "realtime" and args.max_in_flight != 1 else {}),
             **({"guidance": args.guidance} if args.guidance != "none" else {}),
-            **({"flow_steps": args.flow_steps} if args.flow_steps is not None else {}),
+            # the steps the server samples with, asked for or its policy manifest's
+            **({"flow_steps": steps} if (steps := demo.served_flow_steps(args))
+               not in (None, FLOW_STEPS_BEFORE_THE_KEY) else {}),
             **({"chunk_size_threshold": args.chunk_size_threshold}
                if args.chunk_size_threshold != SimConfig().chunk_size_threshold else {}),
             # cells measured before re-anchoring existed ran without it: measured again

@@ -64,6 +64,12 @@ def test_a_cell_knows_the_weights_it_was_measured_with():
     slowed = argparse.Namespace(**{**vars(args), "slowdown": 2.0})
     assert _cell_key(slowed, "p", "sparc", sparc_hash) != _cell_key(args, "p", "sparc",
                                                                      sparc_hash)
+    # the policy's Euler steps: cells of the steps every cell had before the key kept them
+    # stay valid, a policy sampling with others is measured again
+    assert _cell_key(args, "p", "sparc", sparc_hash, 10) == _cell_key(args, "p", "sparc",
+                                                                       sparc_hash)
+    assert _cell_key(args, "p", "sparc", sparc_hash, 5) != _cell_key(args, "p", "sparc",
+                                                                      sparc_hash, 10)
 
 
 def test_a_protocol_the_policy_cannot_run_is_an_error_line(tmp_path, capsys):

@@ -10,6 +10,7 @@ import json
 
 import pytest
 
+from server import DEFAULT_POLICY
 from sparc_stream import cli, link_bench
 from sparc_stream.config import ConfigError
 from sparc_stream.link_bench import Cell
@@ -90,6 +91,14 @@ def test_a_cell_measured_with_the_same_key_is_kept_and_another_key_is_not(tmp_pa
     assert runner(cell)["successes"] == 2 and runner.measured == 0  # no child started
     other = parse("--quick", "--seed", "7", "--out", str(tmp_path))
     assert link_bench.cell_key(other, cell) != link_bench.cell_key(args, cell)
+    # the server's Euler steps: the shipped policy's (its manifest's) or those asked for;
+    # the steps every cell had before the key held them keep those cells valid
+    ten = parse("--quick", "--flow-steps", "10", "--out", str(tmp_path))
+    three = parse("--quick", "--flow-steps", "3", "--out", str(tmp_path))
+    assert "flow_steps" not in link_bench.cell_key(ten, cell)
+    assert link_bench.cell_key(three, cell)["flow_steps"] == 3
+    shipped = json.loads(DEFAULT_POLICY.with_suffix(".json").read_text())["config"]
+    assert link_bench.cell_key(args, cell).get("flow_steps", 10) == shipped["flow_steps"]
 
 
 def test_gather_only_writes_rows_csv_plot_and_the_thinnest_uplink(tmp_path, capsys):
