@@ -279,10 +279,11 @@ class SimClient:
     def _observe(self, ep: EpisodeResult, committed: np.ndarray | None = None) -> _Pending:
         start = time.perf_counter()
         capture_ns = time.time_ns()
+        images = {c: self.env.render_camera(c) for c in self.cfg.cameras}
         state = self.env.observe(with_images=False).state
-        sent, images = self.link.publish(self.env.render_camera, state, self.env.task,
-                                         self.instruction, capture_ns, committed)
-        capture_ms = (time.perf_counter() - start) * 1e3 - sent.publish_ms  # rendering
+        capture_ms = (time.perf_counter() - start) * 1e3
+        sent = self.link.publish(images, state, self.env.task, self.instruction, capture_ns,
+                                 committed)
         pending = _Pending(ep.steps, start, capture_ms, sent,
                            0 if committed is None else len(committed), _executed(ep))
         self._pending[sent.seq] = pending

@@ -1,9 +1,8 @@
 """The robot's side of the wire: observations out, action chunks in.
 
-Per observation the robot publishes one :class:`~sparc_stream.wire.Obs` on
-``sparc/<robot>/obs`` and one :class:`~sparc_stream.wire.RawFrame` with the same
-``seq`` per camera on ``sparc/<robot>/raw/<camera>`` (shared memory on one host),
-each camera's as soon as it is rendered;
+Per observation the robot publishes one :class:`~sparc_stream.wire.RawFrame` per
+camera on ``sparc/<robot>/raw/<camera>`` (shared memory on one host), then one
+:class:`~sparc_stream.wire.Obs` with the same ``seq`` on ``sparc/<robot>/obs``;
 the edge encodes the frames and the server answers with
 :class:`~sparc_stream.wire.Actions` (``obs_seq = seq``) on ``sparc/<robot>/actions``,
 or, when it gave up on that observation, with an
@@ -22,7 +21,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,8 +51,8 @@ class Sent:
     """What one published observation cost and when it left."""
 
     seq: int
-    published: float  # perf_counter just before the message completing it went out
-    publish_ms: float  # packing + putting the obs and the raw frames (rendering not counted)
+    published: float  # perf_counter just before the obs message went out
+    publish_ms: float  # packing + putting the raw frames and the obs
     raw_bytes: int  # the raw frames, packed (same host: shared memory)
     obs_bytes: int  # the obs message, packed (goes to the edge and across to the server)
 
@@ -86,35 +85,27 @@ class RobotLink:
             self._next_seq += 1
             return seq
 
-    def publish(self, render: Callable[[str], np.ndarray], state: np.ndarray, task: str,
+    def publish(self, images: dict[str, np.ndarray], state: np.ndarray, task: str,
                 instruction: str, capture_ns: int,
-                committed: np.ndarray | None = None) -> tuple[Sent, dict[str, np.ndarray]]:
-        """Render each camera with ``render`` and send its raw frame at once, after the obs
-        that names them (the edge pairs the two in either order): the edge encodes one
-        camera while the next renders, instead of waiting for all of them. Returns what
-        was sent and the rendered images. ``committed``: the queued actions the robot
-        executes before the answer can arrive."""
+                committed: np.ndarray | None = None) -> Sent:
+        """Raw frames first, then the obs that completes them (the edge waits for both).
+        ``committed``: the queued actions the robot executes before the answer arrives."""
+        t0 = time.perf_counter()
         seq = self.new_seq()
-        images: dict[str, np.ndarray] = {}
-        raw_bytes = obs_bytes = 0
-        publish_s, published = 0.0, time.perf_counter()
-        for i, cam in enumerate(self.cameras):
-            images[cam] = image = render(cam)
-            t0 = time.perf_counter()
-            if i == 0:
-                obs_bytes = self._obs.put(wire.Obs(
-                    seq=seq, capture_ns=capture_ns, robot=self.robot, task=task,
-                    instruction=instruction, state=np.asarray(state, np.float32),
-                    cameras=self.cameras, height=image.shape[0], width=image.shape[1],
-                    **({"committed": np.asarray(committed, np.float32)}
-                       if committed is not None and len(committed) else {})))
-            # The answer can arrive (on Zenoh's thread) before put() returns: time the
-            # send from just before the frame that completes the observation goes out.
-            published = time.perf_counter()
+        h, w = next(iter(images.values())).shape[:2]
+        raw_bytes = 0
+        for cam in self.cameras:
             raw_bytes += self._raw[cam].put(wire.RawFrame(
-                robot=self.robot, camera=cam, seq=seq, capture_ns=capture_ns, image=image))
-            publish_s += time.perf_counter() - t0
-        return Sent(seq, published, publish_s * 1e3, raw_bytes, obs_bytes), images
+                robot=self.robot, camera=cam, seq=seq, capture_ns=capture_ns, image=images[cam]))
+        # The answer can arrive (on Zenoh's thread) before put() returns: time the send from
+        # just before the obs that completes the observation goes out.
+        published = time.perf_counter()
+        obs_bytes = self._obs.put(wire.Obs(
+            seq=seq, capture_ns=capture_ns, robot=self.robot, task=task, instruction=instruction,
+            state=np.asarray(state, np.float32), cameras=self.cameras, height=h, width=w,
+            **({"committed": np.asarray(committed, np.float32)}
+               if committed is not None and len(committed) else {})))
+        return Sent(seq, published, (time.perf_counter() - t0) * 1e3, raw_bytes, obs_bytes)
 
     def publish_telemetry(self) -> None:
         self._telemetry.put(self._metrics.snapshot())
