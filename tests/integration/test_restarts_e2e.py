@@ -106,18 +106,25 @@ def disrupted(rs: RelayedStream, policy: RecordingPolicy, disrupt) -> dict:
     resumed = min((s for s in answered if s >= first_after), default=None)
     assert resumed is not None, (sorted(answered), rs.robot.counters("server"))
     unanswered_after = [s for s in seqs[resumed:-1] if s not in answered]
+    # the service before the disruption, once it was up: the share the server gave up on
+    up = min(answered)
+    before = [s for s in seqs if up <= s and streamer.sent[s] < began]
+    lost_before = sum(s not in answered for s in before) / max(1, len(before))
     figures = {"observations": len(seqs), "answered": len(answered),
                "down_s": round(ended - began, 2), "recovery_obs": resumed - first_after,
                "stalled_obs": len(seqs) - len(answered),
-               "told_dropped": len(rs.robot.told_dropped())}
+               "told_dropped": len(rs.robot.told_dropped()),
+               "lost_before": round(lost_before, 2)}
     print(f"\n{figures}, unanswered after recovery {unanswered_after}")
-    # Once the stream is back every observation is answered, or on a loaded host given up
-    # by the server with a notice (its frames overdue while a new process warms up: two of
-    # 61 in one full-suite run on a slower 2-core host); none is lost without a word.
+    # Once the stream is back every observation is answered as before the disruption, or
+    # given up by the server with a notice; none is lost without a word. A host that cannot
+    # serve this 20 Hz stream gives up on some observations before the disruption too (a
+    # third of them in the hyperprior rig on one 2-core host, every one with a notice), so
+    # the bar is the service before it: at most 10 points more given up after recovery.
     told = rs.robot.told_dropped()
     assert all(s in told for s in unanswered_after), (unanswered_after, figures)
-    assert len(unanswered_after) <= max(1, (len(seqs) - resumed) // 10), (unanswered_after,
-                                                                        figures)
+    allowed = max(1, int((len(seqs) - resumed) * (lost_before + 0.1)))
+    assert len(unanswered_after) <= allowed, (unanswered_after, figures)
     assert figures["recovery_obs"] <= RECOVER_WITHIN, figures
     return figures
 
