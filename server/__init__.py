@@ -11,3 +11,9 @@ DEFAULT_POLICY = pathlib.Path(__file__).parent / "zoo" / "default_policy.safeten
 # Every sweep and link-bench cell measured before their keys held the policy's Euler steps
 # was measured with these; such cells stay valid, cells of other steps are measured again.
 FLOW_STEPS_BEFORE_THE_KEY = 10
+
+
+def flow_steps_key(steps: int | None) -> dict[str, int]:
+    """A cell key's entry for the Euler steps it was measured with: none for the steps
+    of every cell before the keys held them (or a policy without steps)."""
+    return {"flow_steps": steps} if steps not in (None, FLOW_STEPS_BEFORE_THE_KEY) else {}

@@ -318,6 +318,11 @@ def load_eval_policy(path: str, guidance: str = "none", flow_steps: int | None =
     return with_options(policy, options) if options else policy
 
 
+def policy_flow_steps(policy) -> int | None:
+    """The Euler steps ``policy`` samples with (None for a policy that has none)."""
+    return getattr(getattr(policy, "config", None), "flow_steps", None)
+
+
 def _indexed_episode(task: str, cfg: argparse.Namespace, index: int
                      ) -> tuple[int, tuple[Episode, list[float], list[int]]]:
     return index, _worker_episode(task, cfg.seed + index, cfg)
@@ -548,7 +553,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         "guidance": args.guidance, "reanchor": args.reanchor, "slowdown": args.slowdown,
         **({"queue": True, "max_in_flight": args.max_in_flight,
             "look_before_grip": args.look_before_grip} if args.queue else {}),
-        "flow_steps": getattr(getattr(policy, "config", None), "flow_steps", None),
+        "flow_steps": policy_flow_steps(policy),
         "wall_s": round(time.perf_counter() - t0, 1),
         "argv": [pathlib.Path(sys.argv[0]).name, *sys.argv[1:]],
         "tasks": results,

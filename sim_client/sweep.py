@@ -28,7 +28,7 @@ from typing import Any
 
 from codec.streams import CodecOptionError, parse_spec
 from codec.streams import family as codec_family
-from server import FLOW_STEPS_BEFORE_THE_KEY
+from server import flow_steps_key
 from sim_client.evaluate import (
     EvalError,
     _tasks,
@@ -36,6 +36,7 @@ from sim_client.evaluate import (
     check_protocol,
     evaluate_task,
     load_eval_policy,
+    policy_flow_steps,
 )
 
 log = logging.getLogger(__name__)
@@ -70,8 +71,7 @@ def _cell_key(args: argparse.Namespace, policy_hash: str, spec: str,
             "max_steps": args.max_steps,
             **({"reanchor": args.reanchor} if args.delay else {}),
             **({"slowdown": args.slowdown} if args.slowdown != 1.0 else {}),
-            **({"flow_steps": flow_steps}
-               if flow_steps not in (None, FLOW_STEPS_BEFORE_THE_KEY) else {}),
+            **flow_steps_key(flow_steps),
             **({"queue": True, "max_in_flight": args.max_in_flight,
                 "look_before_grip": args.look_before_grip} if args.queue else {})}
 
@@ -191,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
                 continue
             streams, codec_hash = open_streams(spec, tuple(policy.cameras))
             key = _cell_key(args, policy.weights_hash, spec, codec_hash,
-                            getattr(getattr(policy, "config", None), "flow_steps", None))
+                            policy_flow_steps(policy))
             if path.exists() and json.loads(path.read_text()).get("key") == key:
                 log.info("cell %s / %s: done before, kept", spec, task)
                 continue

@@ -67,13 +67,13 @@ def percentiles(values: list[float]) -> dict[str, float | None]:
     return {"n": int(a.size), "p50": float(p50), "p95": float(p95), "mean": float(a.mean())}
 
 
-def sim_speed(episodes: list[dict[str, Any]], control_freq: float) -> float:
-    """Control steps run per wall-clock second, as a fraction of ``control_freq``: under 1
-    the real-time loop fell behind and dropped ticks (overruns of more than one period),
-    so the robot's world ran in partial slow motion and its answers came fewer steps late
-    than the wall clock says."""
-    wall = sum(e["wall_s"] for e in episodes)
-    return sum(e["steps"] for e in episodes) / wall / control_freq
+def sim_speed(episodes: list[dict[str, Any]], control_freq: float) -> float | None:
+    """Control steps run per wall-clock second, as a fraction of ``control_freq`` (None
+    without wall time): under 1 the real-time loop fell behind and dropped ticks (overruns
+    of more than one period), so the robot's world ran in partial slow motion and its
+    answers came fewer steps late than the wall clock says."""
+    wall = sum(e.get("wall_s", 0.0) for e in episodes)
+    return sum(e["steps"] for e in episodes) / wall / control_freq if wall > 0 else None
 
 
 def summarize(sim: dict[str, Any], cameras: tuple[str, ...], height: int,
@@ -92,7 +92,7 @@ def summarize(sim: dict[str, Any], cameras: tuple[str, ...], height: int,
             wire_bytes.append(sum(frames) + r["obs_bytes"])
             payload.append(sum(_per_camera(server, "payload_bytes", cameras)))
     lo, hi = wilson_interval(k, n)
-    wall = sum(e.get("wall_s", 0.0) for e in episodes)
+    speed = sim_speed(episodes, sim["control_freq"]) if sim.get("run_mode") == "realtime" else None
     return {
         "episodes": n, "successes": k, "success_rate": k / n if n else None,
         "wilson95": [lo, hi], "seeds": [e["seed"] for e in episodes],
@@ -109,8 +109,7 @@ def summarize(sim: dict[str, Any], cameras: tuple[str, ...], height: int,
         # --delay D` replays (records from before the sim wrote late_steps have none)
         "answer_delay_steps": percentiles([r["late_steps"] for r in records
                                            if "late_steps" in r]),
-        **({"sim_speed": sim_speed(episodes, sim["control_freq"])}
-           if sim.get("run_mode") == "realtime" and wall > 0 else {}),
+        **({"sim_speed": speed} if speed is not None else {}),
         "latency_ms": {s: percentiles(v) for s, v in stage_samples(records, cameras).items()},
     }
 
@@ -124,7 +123,7 @@ def format_table(summary: dict[str, Any], title: str) -> str:
     rate = s["success_rate"]
     lo, hi = s["wilson95"]
     bpp, wire_b, raw = s["bpp"], s["wire_bytes_per_obs"], s["raw_bytes_per_obs"]
-    late = s.get("answer_delay_steps") or percentiles([])
+    late = s["answer_delay_steps"]
     lines = [
         title,
         "",

@@ -49,7 +49,7 @@ import time
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from server import FLOW_STEPS_BEFORE_THE_KEY
+from server import flow_steps_key
 from sparc_stream import demo, demo_report, netns
 from sparc_stream.config import ConfigError
 from sparc_stream.daemon_config import SimConfig
@@ -154,8 +154,7 @@ def cell_key(args, cell: Cell) -> dict[str, Any]:
                if cell.run_mode == "realtime" and args.max_in_flight != 1 else {}),
             **({"guidance": args.guidance} if args.guidance != "none" else {}),
             # the steps the server samples with, asked for or its policy manifest's
-            **({"flow_steps": steps} if (steps := demo.served_flow_steps(args))
-               not in (None, FLOW_STEPS_BEFORE_THE_KEY) else {}),
+            **flow_steps_key(demo.served_flow_steps(args)),
             **({"chunk_size_threshold": args.chunk_size_threshold}
                if args.chunk_size_threshold != SimConfig().chunk_size_threshold else {}),
             # cells measured before re-anchoring existed ran without it: measured again
