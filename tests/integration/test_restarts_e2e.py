@@ -118,8 +118,8 @@ def disrupted(rs: RelayedStream, policy: RecordingPolicy, disrupt) -> dict:
     print(f"\n{figures}, unanswered after recovery {unanswered_after}")
     # Once the stream is back every observation is answered as before the disruption, or
     # given up by the server with a notice; none is lost without a word. A host that cannot
-    # serve this 20 Hz stream gives up on some observations before the disruption too (a
-    # third of them in the hyperprior rig on one 2-core host, every one with a notice), so
+    # serve this 20 Hz stream gives up on some observations before the disruption too (40
+    # to 58 % of them in the hyperprior rig on one 2-core host, every one with a notice), so
     # the bar is the service before it: at most 10 points more given up after recovery.
     told = rs.robot.told_dropped()
     assert all(s in told for s in unanswered_after), (unanswered_after, figures)
