@@ -10,6 +10,12 @@ observation a second sim continues from the robot's state: the committed prefix,
 then an expert re-planned there (:meth:`Expert.resume`) for the chunk's remaining
 rows. Each sample keeps its own rendered frames, so a corrections file written
 here trains without a demo file (`sparc train policy --corrections`).
+
+With ``--robot queue`` the real-time robot drives instead, on the step clock of
+`sparc eval --queue` (its action queue, re-anchoring, looking before gripping, every
+answer ``d`` steps late), and each observation it sends is labelled with the expert
+re-planned from that state: a whole chunk, no committed prefix, the target of a
+policy that plans from what it sees and leaves the delay to the queue.
 """
 
 from __future__ import annotations
@@ -34,6 +40,9 @@ from sparc_stream.config import ConfigError, add_dataclass_arguments, dataclass_
 log = logging.getLogger(__name__)
 
 
+ROBOTS = ("replay", "queue")
+
+
 @dataclass
 class DaggerConfig:
     task: str = field(default="stack", metadata={"help": "task the policy drives"})
@@ -42,9 +51,16 @@ class DaggerConfig:
         "help": "first episode seed (keep clear of the eval seeds 42+ and the demos' 1000+)"})
     delays: list[int] = field(default_factory=lambda: [2, 4, 6, 8], metadata={
         "help": "replayed delays, one per episode in turn"})
-    execute: int = field(default=8, metadata={"help": "rows a chunk runs before re-planning"})
+    execute: int = field(default=8, metadata={"help": "rows a chunk runs before re-planning "
+                                                      "(--robot replay)"})
+    robot: str = field(default="replay", metadata={
+        "help": "who drives: replay (the receding-horizon replay of `sparc eval --delay`, "
+                "the committed prefix passed to the policy) or queue (the real-time robot "
+                "on the step clock of `sparc eval --queue`, labels without a prefix)",
+        "choices": ROBOTS})
     policy: str = field(default="", metadata={"help": "the policy that drives (default: "
-                                                      "shipped); it must condition on --delays"})
+                                                      "shipped); with --robot replay it must "
+                                                      "condition on --delays"})
     out: str = field(default="data/dagger/{task}.hdf5", metadata={"help": "HDF5 file"})
     workers: int = field(default=2, metadata={"help": "episodes in parallel over N processes"})
 
@@ -53,6 +69,8 @@ class DaggerConfig:
             raise ConfigError("--episodes, --workers and --execute must be positive")
         if not self.delays or min(self.delays) < 0:
             raise ConfigError(f"--delays must be non-negative, got {self.delays}")
+        if self.robot not in ROBOTS:
+            raise ConfigError(f"--robot must be one of {ROBOTS}, got {self.robot!r}")
 
 
 @dataclass
@@ -103,6 +121,30 @@ def rollout(env, branch, policy, seed: int, delay: int, execute: int) -> Rollout
                    np.stack(states), np.stack(labels), np.array(delays, np.int64))
 
 
+def queued_rollout(env, branch, policy, seed: int, delay: int) -> Rollout:
+    """One episode of the real-time robot on the step clock, answers ``delay`` steps late
+    (:func:`sim_client.evaluate.run_queued_episode`), every observation it sends labelled
+    with a chunk of the expert re-planned there."""
+    from sim_client.evaluate import run_queued_episode
+    from sim_client.experts import Expert
+
+    frames, states, labels = [], [], []
+    no_prefix = np.zeros((0, 7), np.float32)
+
+    def label(obs) -> None:
+        frames.append(obs.images)
+        states.append(obs.state)
+        # One seed per episode, as in rollout().
+        labels.append(expert_rows(branch, env.snapshot(), no_prefix, Expert(env.task, seed),
+                                  policy.chunk_size, resume=True))
+
+    episode = run_queued_episode(env, policy, seed, env.horizon, delay=delay,
+                                 on_observe=label)
+    return Rollout(seed, delay, episode.success,
+                   {c: np.stack([f[c] for f in frames]) for c in frames[0]},
+                   np.stack(states), np.stack(labels), np.zeros(len(states), np.int64))
+
+
 _WORKER: dict = {}
 
 
@@ -115,13 +157,15 @@ def _init_worker(policy_path: str) -> None:
     _WORKER.update(policy=load_policy(policy_path), envs=None)
 
 
-def _worker(task: str, seed: int, delay: int, execute: int) -> Rollout:
+def _worker(task: str, seed: int, delay: int, execute: int, robot: str) -> Rollout:
     from sim_client.envs import make_env
 
     policy = _WORKER["policy"]
     if _WORKER["envs"] is None:
         _WORKER["envs"] = (make_env(task, image_size=policy.image_size, seed=0),
                            make_env(task, image_size=policy.image_size, seed=0, render=False))
+    if robot == "queue":
+        return queued_rollout(*_WORKER["envs"], policy, seed, delay)
     return rollout(*_WORKER["envs"], policy, seed, delay, execute)
 
 
@@ -152,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"unknown task {cfg.task!r}; known: {sorted(TASKS)}")
     policy_path = cfg.policy or str(DEFAULT_POLICY)
     policy = load_policy(policy_path)
-    if max(cfg.delays) > policy.max_delay:
+    if cfg.robot == "replay" and max(cfg.delays) > policy.max_delay:
         raise ConfigError(f"the policy conditions on at most {policy.max_delay} committed "
                           f"actions; --delays asks for {max(cfg.delays)}")
     path = pathlib.Path(cfg.out.format(task=cfg.task))
@@ -160,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
     seeds = [cfg.seed_base + i for i in range(cfg.episodes)]
     with h5py.File(path, "a") as out:
         for key, value in {"policy": policy.weights_hash, "execute": cfg.execute,
-                           "task": cfg.task}.items():
+                           "task": cfg.task, "robot": cfg.robot}.items():
             if key in out.attrs and out.attrs[key] != value:
                 raise ConfigError(f"{path} was made with {key}={out.attrs[key]}, not {value}")
             out.attrs[key] = value
@@ -170,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
                                  initargs=(policy_path,)) as pool:
             futures = [pool.submit(_worker, cfg.task, s,
                                    cfg.delays[(s - cfg.seed_base) % len(cfg.delays)],
-                                   cfg.execute) for s in todo]
+                                   cfg.execute, cfg.robot) for s in todo]
             bar = tqdm(as_completed(futures), total=len(seeds), initial=len(seeds) - len(todo),
                        desc=f"dagger {cfg.task}", unit="ep", file=sys.stderr)
             for fut in bar:

@@ -23,6 +23,7 @@ import math
 import pathlib
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -215,7 +216,8 @@ def run_queued_episode(env, policy, seed: int, max_steps: int,
                        max_in_flight: int = 0, reanchor: bool = True,
                        look_before_grip: bool = _ROBOT.look_before_grip,
                        threshold: float = _ROBOT.chunk_size_threshold,
-                       margin: int = _ROBOT.delay_margin_steps) -> Episode:
+                       margin: int = _ROBOT.delay_margin_steps,
+                       on_observe: Callable[[Observation], None] | None = None) -> Episode:
     """The real-time robot's loop on a step clock: its :class:`ActionQueue` (the robot's
     threshold and aggregation), asking rule (:meth:`ActionQueue.needs_observation` at the
     round trip plus ``margin``, up to ``max_in_flight`` observations spaced by
@@ -223,7 +225,8 @@ def run_queued_episode(env, policy, seed: int, max_steps: int,
     with every answer arriving exactly ``delay`` control steps after its observation.
     What `sparc demo --run-mode realtime` does, without the wall clock's jitter and load,
     and for delays the receding-horizon replay of :func:`run_episode` cannot take (over
-    half a chunk, several observations in flight)."""
+    half a chunk, several observations in flight). ``on_observe`` sees every observation
+    the robot sends, before the policy does (`sparc dagger` labels them there)."""
     env.reset(seed)
     if streams is not None:
         streams.reset()
@@ -246,6 +249,8 @@ def run_queued_episode(env, policy, seed: int, max_steps: int,
         if (queue.looking or queue.needs_observation(delay + margin)) and may_send(
                 len(in_flight), since, delay, max_in_flight, queue.looking):
             obs = env.observe(with_images=True)
+            if on_observe is not None:
+                on_observe(obs)
             chunk = policy.infer(streams.roundtrip(obs) if streams is not None else obs)
             infer_ms.append(chunk.timings.get("infer_ms", 0.0))
             in_flight.append((steps + delay, executed, chunk.actions))

@@ -148,3 +148,26 @@ def test_dagger_labels_every_observation_the_policy_reaches(envs):
         assert np.abs(r.actions[1:, :, :3]).sum() > 0  # the expert moves, chunk after chunk
     finally:
         render.close()
+
+
+def test_dagger_queue_labels_what_the_real_time_robot_sends(envs):
+    from sim_client.dagger import queued_rollout
+    from sim_client.evaluate import run_queued_episode
+
+    policy = load_policy(DEFAULT_POLICY)
+    render = make_env("lift", image_size=policy.image_size, seed=0)
+    try:
+        r = queued_rollout(render, envs[1], policy, seed=42, delay=4)
+        # Labelling runs in a second sim: the episode is the one `sparc eval --queue` plays.
+        plain = run_queued_episode(render, policy, 42, render.horizon, delay=4)
+        assert (r.success, len(r.state)) == (plain.success, plain.inferences)
+        assert r.actions.shape == (len(r.state), policy.chunk_size, 7) and not r.delays.any()
+        render.reset(42)
+        expert = Expert("lift", 42)
+        expert.resume(render)
+        np.testing.assert_allclose(r.actions[0, 0], expert.act(render), atol=1e-5)
+        # Later observations are of states the delayed robot reached, labelled from there.
+        assert not np.allclose(r.state[1], r.state[0])
+        assert np.abs(r.actions[1:, :, :3]).sum() > 0
+    finally:
+        render.close()
