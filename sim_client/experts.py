@@ -40,6 +40,10 @@ class Phase:
     speed: float = 1.0  # cap on the position action's norm
     max_steps: int = 80  # give up on the phase (the episode then likely fails)
     holding: str | None = None  # body that must stay in the hand, else the expert re-plans
+    # Resumed (Expert.resume): start at the last phase of its part of the task (reaching
+    # for the object, or holding it) whose test passes (None: not a place to start, but
+    # for the first phase of each part).
+    resume_if: Callable[[SimEnv], bool] | None = None
 
 
 def down_rotation(yaw: float) -> np.ndarray:
@@ -127,22 +131,48 @@ class Expert:
         self.gain = float(self.rng.uniform(0.8, 1.2)) * self.gain_scale
         self.jitter = float(self.rng.uniform(0.0, 0.06))
 
-    GRASP_DISTANCE = 0.02  # m: the object is between the fingers
+    GRASP_DISTANCE = 0.01  # m from the grasp point: close there ("descend" ends at 0.008)
     CLOSED_GAP = 0.055  # m between the fingers: closed on the object (open: ~0.08)
+    EMPTY_GAP = 0.01  # m: closed on nothing (~0.002; on a cube 0.04, on the can 0.05)
 
     def resume(self, env: SimEnv) -> None:
         """Plan from the env's current state in the middle of a task (someone else drove
-        it here): as :meth:`reset`, but with the object between the fingers start at the
-        grasp, and with it held at the first phase that carries it."""
+        it here): as :meth:`reset`, but with the open hand at the grasp point start at
+        the grasp, with it held (closed on it, within :attr:`DROP_DISTANCE`) at the last
+        holding phase whose ``resume_if`` passes, keeping the hand's yaw, and else at the
+        last phase before the grasp whose ``resume_if`` passes (an open hand already
+        over the object goes on down, where a plan from scratch rises first).
+
+        Held is the expert's own test of a grasp (:meth:`_dropped`). With the earlier test,
+        the object's centre within 2 cm of the gripper site, a cube the real-time robot
+        had grasped off-centre and carried counted as not held, and the label was to open
+        the hand and approach again: 19 of 36 observations of three successful Stack
+        rollouts at a 6-step delay, in `sparc dagger --robot queue`. Re-planned from the
+        first carrying phase, a cube held over the other one went back up; re-planned
+        yaw, the hand could turn 90 degrees with the cube in it."""
         self.reset(env)
         carrying = next((i for i, p in enumerate(self.phases) if p.holding), None)
         if carrying is None or carrying == 0:
             return
+
+        def last_passing(phases: range) -> int:
+            return max(i for i in phases if i == phases[0] or (
+                self.phases[i].resume_if is not None and self.phases[i].resume_if(env)))
+
         body = self.phases[carrying].holding
-        if np.linalg.norm(_body(env, body) - env.eef_pose()[0]) < self.GRASP_DISTANCE:
-            qpos = env.state()[7:9]  # the two finger joints
-            closed = float(qpos[0] - qpos[1]) < self.CLOSED_GAP
-            self.index = carrying if closed else carrying - 1
+        distance = float(np.linalg.norm(_body(env, body) - env.eef_pose()[0]))
+        qpos = env.state()[7:9]  # the two finger joints
+        gap = float(qpos[0] - qpos[1])
+        if self.EMPTY_GAP < gap < self.CLOSED_GAP and distance < self.DROP_DISTANCE:
+            held = next((i for i in range(carrying, len(self.phases))
+                         if not self.phases[i].holding), len(self.phases))
+            self.index = last_passing(range(carrying, held))
+            self.yaw = yaw_of(env.eef_pose()[1])
+        elif gap >= self.CLOSED_GAP and float(np.linalg.norm(
+                self.phases[carrying - 1].target(env) - env.eef_pose()[0])) < self.GRASP_DISTANCE:
+            self.index = carrying - 1
+        else:
+            self.index = last_passing(range(0, carrying))
 
     def act(self, env: SimEnv) -> np.ndarray:
         if not self.phases:
@@ -213,6 +243,13 @@ def _pick(env: SimEnv, rng: np.random.Generator, body: str, symmetry: float | No
         yaw = grasp_yaw(yaw, env.body_pose(body)[1], symmetry, avoid=toward)
     offset = np.array([*rng.normal(0.0, 0.003, 2), grasp_dz + rng.uniform(-0.006, 0.004)])
     hover = np.array([0.0, 0.0, rng.uniform(0.06, 0.12)])
+    def over_it(e: SimEnv) -> bool:  # where "approach" ends, or lower, hand open
+        site = e.eef_pose()[0]
+        grasp_at = _body(e, body) + offset
+        return bool(np.linalg.norm((site - grasp_at)[:2]) < 0.015
+                    and site[2] < grasp_at[2] + hover[2] + 0.02 and e.state()[7] - e.state()[8]
+                    >= Expert.CLOSED_GAP)
+
     phases = []
     if pos[2] < _body(env, body)[2] + hover[2] - 0.02:
         # A re-plan after a miss starts low, beside the object: rise before moving over.
@@ -221,7 +258,7 @@ def _pick(env: SimEnv, rng: np.random.Generator, body: str, symmetry: float | No
     return phases + [
         Phase("approach", lambda e: _body(e, body) + offset + hover, OPEN, tol=0.02),
         Phase("descend", lambda e: _body(e, body) + offset, OPEN, tol=0.008, speed=0.6,
-              max_steps=40),
+              max_steps=40, resume_if=over_it),
         Phase("grasp", lambda e: _body(e, body) + offset, CLOSED, steps=int(rng.integers(8, 12))),
     ], yaw
 
@@ -276,12 +313,22 @@ def plan_stack(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase], floa
         return lambda e: _body(e, "cubeB_main") + jitter + np.array([0.0, 0.0, stacked + h])
 
     up = _FromHere(np.zeros(3), z=_table_z(env) + 0.05 + stacked + hover + 0.02)
+
+    def beside(e: SimEnv) -> float:  # horizontal distance of the held cube from its goal
+        return float(np.linalg.norm((_body(e, "cubeA_main") - above(hover)(e))[:2]))
+
+    def lifted(e: SimEnv) -> bool:  # high enough to carry the cube over the other one
+        return bool(_body(e, "cubeA_main")[2] >= above(hover)(e)[2] - 0.01)
+
+    def over_it(e: SimEnv) -> bool:  # where "over" ends: above the goal, not above hover
+        return bool(beside(e) < 0.01 and _body(e, "cubeA_main")[2] < above(hover)(e)[2] + 0.01)
+
     phases += [
         Phase("lift", up, CLOSED, tol=0.02, speed=0.8, holding="cubeA_main"),
         Phase("over", _carry_to("cubeA_main", above(hover)), CLOSED, tol=0.008, speed=0.8,
-              holding="cubeA_main"),
+              holding="cubeA_main", resume_if=lifted),
         Phase("lower", _carry_to("cubeA_main", above(drop)), CLOSED, tol=0.004, speed=0.3,
-              holding="cubeA_main"),
+              holding="cubeA_main", resume_if=over_it),
         Phase("release", _FromHere(np.zeros(3)), OPEN, steps=int(rng.integers(6, 10))),
         Phase("retreat", _FromHere(np.array([0.0, 0.0, 0.08])), OPEN, tol=0.02),
     ]
@@ -309,12 +356,22 @@ def plan_pickplacecan(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase
     def at_goal(e: SimEnv) -> np.ndarray:
         return np.array([goal[0], goal[1], rest_z + drop])
 
+    def beside(e: SimEnv) -> float:  # horizontal distance of the held can from its goal
+        return float(np.linalg.norm(_body(e, "Can_main")[:2] - goal[:2]))
+
+    def lifted(e: SimEnv) -> bool:  # where "lift" ends (its tolerance) or near the goal
+        return bool(e.eef_pose()[0][2] >= carry_z - 0.03 or beside(e) < 0.03)
+
+    def over_it(e: SimEnv) -> bool:  # where "carry" ends: above the goal, not above carry_z
+        return bool(beside(e) < 0.02 and _body(e, "Can_main")[2] < carry_z + 0.02)
+
     phases += [
         Phase("lift", _FromHere(np.zeros(3), z=carry_z), CLOSED, tol=0.03, speed=0.8,
               holding="Can_main"),
-        Phase("carry", _carry_to("Can_main", over_goal), CLOSED, tol=0.02, holding="Can_main"),
+        Phase("carry", _carry_to("Can_main", over_goal), CLOSED, tol=0.02, holding="Can_main",
+              resume_if=lifted),
         Phase("lower", _carry_to("Can_main", at_goal), CLOSED, tol=0.01, speed=0.5,
-              holding="Can_main"),
+              holding="Can_main", resume_if=over_it),
         Phase("release", _FromHere(np.zeros(3)), OPEN, steps=int(rng.integers(6, 10))),
         Phase("retreat", _FromHere(np.array([0.0, 0.0, 0.10])), OPEN, tol=0.02),
     ]

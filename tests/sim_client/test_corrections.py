@@ -171,3 +171,47 @@ def test_dagger_queue_labels_what_the_real_time_robot_sends(envs):
         assert np.abs(r.actions[1:, :, :3]).sum() > 0
     finally:
         render.close()
+
+
+def test_a_resumed_expert_goes_on_where_the_stack_expert_is():
+    # The same seed plans the same hover heights and offsets: resumed at any step of the
+    # expert's own episode, it should be in the phase the expert is in, and act alike.
+    env = make_env("stack", image_size=64, seed=0, render=False)
+    try:
+        env.reset(1000)
+        driver = Expert("stack", 1000)
+        driver.reset(env)
+        seen = []
+        while driver.phase != "done" and env.steps < 200:
+            resumed = Expert("stack", 1000)
+            resumed.resume(env)
+            label = resumed.act(env)
+            action = driver.act(env)
+            seen.append((driver.phase, resumed.phase, label))
+            env.step(action)
+        for phase in ("descend", "lift", "over", "lower"):
+            at = [(r, a) for p, r, a in seen if p == phase]
+            assert at, phase
+            agree = np.mean([r == phase for r, _ in at])
+            # The last steps of "lift" hold the cube high enough to carry it over: resumed
+            # there it goes over at once (the expert's own run went higher first).
+            assert agree >= (0.6 if phase == "lift" else 0.8), (
+                phase, [r for r, _ in at if r != phase])
+        held = [a for p, _, a in seen if p in ("lift", "over", "lower")]
+        # Held, the hand stays closed and keeps its yaw (no 90-degree turn with the cube).
+        assert all(a[6] > 0 for a in held)
+        assert max(float(np.abs(a[3:6]).max()) for a in held) < 0.2
+    finally:
+        env.close()
+
+
+def test_a_hand_closed_on_nothing_reaches_for_the_cube_again(envs):
+    env, _ = envs
+    env.reset(1000)
+    close = np.zeros(7)
+    close[6] = 1.0
+    for _ in range(15):
+        env.step(close)
+    resumed = Expert("lift", 1000)
+    resumed.resume(env)
+    assert resumed.phase in ("rise", "approach") and resumed.act(env)[6] < 0
