@@ -244,9 +244,13 @@ def _pick(env: SimEnv, rng: np.random.Generator, body: str, symmetry: float | No
     offset = np.array([*rng.normal(0.0, 0.003, 2), grasp_dz + rng.uniform(-0.006, 0.004)])
     hover = np.array([0.0, 0.0, rng.uniform(0.06, 0.12)])
     def over_it(e: SimEnv) -> bool:  # where "approach" ends, or lower, hand open
+        # Within 2.5 cm across, descending corrects it on the way down: the open fingers
+        # (8 cm apart) about clear a 4 cm cube; the expert's own run comes within 0.8 cm,
+        # and the real-time robot closed 2.2 cm off on a cube it then stacked (a traced
+        # `sparc dagger --robot queue` rollout, seed 5001, delay 5).
         site = e.eef_pose()[0]
         grasp_at = _body(e, body) + offset
-        return bool(np.linalg.norm((site - grasp_at)[:2]) < 0.015
+        return bool(np.linalg.norm((site - grasp_at)[:2]) < 0.025
                     and site[2] < grasp_at[2] + hover[2] + 0.02 and e.state()[7] - e.state()[8]
                     >= Expert.CLOSED_GAP)
 
@@ -320,8 +324,10 @@ def plan_stack(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase], floa
     def lifted(e: SimEnv) -> bool:  # high enough to carry the cube over the other one
         return bool(_body(e, "cubeA_main")[2] >= above(hover)(e)[2] - 0.01)
 
-    def over_it(e: SimEnv) -> bool:  # where "over" ends: above the goal, not above hover
-        return bool(beside(e) < 0.01 and _body(e, "cubeA_main")[2] < above(hover)(e)[2] + 0.01)
+    def over_it(e: SimEnv) -> bool:  # above the other cube (or on it, a little off), low
+        # Within 2 cm across, the cube (2 cm half size) rests on the other (2.5 cm): lower
+        # and let go, where a plan from "lift" would raise it again.
+        return bool(beside(e) < 0.02 and _body(e, "cubeA_main")[2] < above(hover)(e)[2] + 0.01)
 
     phases += [
         Phase("lift", up, CLOSED, tol=0.02, speed=0.8, holding="cubeA_main"),
