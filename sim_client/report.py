@@ -480,6 +480,10 @@ class Report:
         blocks += ["### Euler steps of the flow policy (`sparc eval --flow-steps`, lockstep; "
                    "success k/n [Wilson 95 %, in %])"]
         blocks += self.guarded(lambda: self.rtc_table("flow_steps/*.json"))
+        blocks += ["### DAgger with the real-time robot (`sparc dagger --robot queue`: the "
+                   "fine-tune against the policy it started from, lockstep and on the step "
+                   "clock; success k/n [Wilson 95 %, in %])"]
+        blocks += self.guarded(lambda: self.rtc_table("dagger/*.json"))
         return blocks
 
     def demo_table(self) -> list[str | Table]:
