@@ -69,8 +69,6 @@ class DaggerConfig:
             raise ConfigError("--episodes, --workers and --execute must be positive")
         if not self.delays or min(self.delays) < 0:
             raise ConfigError(f"--delays must be non-negative, got {self.delays}")
-        if self.robot not in ROBOTS:
-            raise ConfigError(f"--robot must be one of {ROBOTS}, got {self.robot!r}")
 
 
 @dataclass

@@ -160,16 +160,16 @@ class Expert:
                 self.phases[i].resume_if is not None and self.phases[i].resume_if(env)))
 
         body = self.phases[carrying].holding
-        distance = float(np.linalg.norm(_body(env, body) - env.eef_pose()[0]))
-        qpos = env.state()[7:9]  # the two finger joints
-        gap = float(qpos[0] - qpos[1])
+        site, rot = env.eef_pose()
+        distance = float(np.linalg.norm(_body(env, body) - site))
+        gap = _finger_gap(env)
         if self.EMPTY_GAP < gap < self.CLOSED_GAP and distance < self.DROP_DISTANCE:
             held = next((i for i in range(carrying, len(self.phases))
                          if not self.phases[i].holding), len(self.phases))
             self.index = last_passing(range(carrying, held))
-            self.yaw = yaw_of(env.eef_pose()[1])
+            self.yaw = yaw_of(rot)
         elif gap >= self.CLOSED_GAP and float(np.linalg.norm(
-                self.phases[carrying - 1].target(env) - env.eef_pose()[0])) < self.GRASP_DISTANCE:
+                self.phases[carrying - 1].target(env) - site)) < self.GRASP_DISTANCE:
             self.index = carrying - 1
         else:
             self.index = last_passing(range(0, carrying))
@@ -233,6 +233,12 @@ def _body(env: SimEnv, name: str) -> np.ndarray:
     return env.body_pose(name)[0]
 
 
+def _finger_gap(env: SimEnv) -> float:
+    """Metres between the two finger joints (open ~0.08, on a cube 0.04, on nothing ~0)."""
+    qpos = env.state()[7:9]
+    return float(qpos[0] - qpos[1])
+
+
 def _pick(env: SimEnv, rng: np.random.Generator, body: str, symmetry: float | None,
           grasp_dz: float, avoid: str | None = None) -> tuple[list[Phase], float]:
     """Phases that bring the open gripper above ``body``, down around it, and closed."""
@@ -243,6 +249,7 @@ def _pick(env: SimEnv, rng: np.random.Generator, body: str, symmetry: float | No
         yaw = grasp_yaw(yaw, env.body_pose(body)[1], symmetry, avoid=toward)
     offset = np.array([*rng.normal(0.0, 0.003, 2), grasp_dz + rng.uniform(-0.006, 0.004)])
     hover = np.array([0.0, 0.0, rng.uniform(0.06, 0.12)])
+
     def over_it(e: SimEnv) -> bool:  # where "approach" ends, or lower, hand open
         # Within 2.5 cm across, descending corrects it on the way down: the open fingers
         # (8 cm apart) about clear a 4 cm cube; the expert's own run comes within 0.8 cm,
@@ -251,8 +258,8 @@ def _pick(env: SimEnv, rng: np.random.Generator, body: str, symmetry: float | No
         site = e.eef_pose()[0]
         grasp_at = _body(e, body) + offset
         return bool(np.linalg.norm((site - grasp_at)[:2]) < 0.025
-                    and site[2] < grasp_at[2] + hover[2] + 0.02 and e.state()[7] - e.state()[8]
-                    >= Expert.CLOSED_GAP)
+                    and site[2] < grasp_at[2] + hover[2] + 0.02
+                    and _finger_gap(e) >= Expert.CLOSED_GAP)
 
     phases = []
     if pos[2] < _body(env, body)[2] + hover[2] - 0.02:
