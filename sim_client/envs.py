@@ -203,6 +203,11 @@ class SimEnv:
         return np.concatenate([np.asarray(self._obs[k], np.float32).ravel()
                                for k in STATE_KEYS]).astype(np.float32)
 
+    def finger_closing_speed(self) -> float:
+        """m/s at which the gap between the fingers shrinks (closing ~0.1, settled ~0)."""
+        qvel = np.asarray(self._obs["robot0_gripper_qvel"], np.float64)
+        return float(qvel[1] - qvel[0])
+
     def render_camera(self, camera: str) -> np.ndarray:
         if not self.render:
             raise SimError("this env was made with render=False; it cannot render cameras")

@@ -134,6 +134,11 @@ class Expert:
     GRASP_DISTANCE = 0.01  # m from the grasp point: close there ("descend" ends at 0.008)
     CLOSED_GAP = 0.055  # m between the fingers: closed on the object (open: ~0.08)
     EMPTY_GAP = 0.01  # m: closed on nothing (~0.002; on a cube 0.04, on the can 0.05)
+    # Fingers still closing faster than this (m/s; ~0.1 while closing, under 0.03 once
+    # on the cube) finish the grasp, in about SETTLE_STEPS steps from CLOSED_GAP, before
+    # lifting: the expert's own grasp lifts only once they have stopped.
+    CLOSING_SPEED = 0.04
+    SETTLE_STEPS = 3
 
     def resume(self, env: SimEnv) -> None:
         """Plan from the env's current state in the middle of a task (someone else drove
@@ -149,7 +154,10 @@ class Expert:
         the hand and approach again: 19 of 36 observations of three successful Stack
         rollouts at a 6-step delay, in `sparc dagger --robot queue`. Re-planned from the
         first carrying phase, a cube held over the other one went back up; re-planned
-        yaw, the hand could turn 90 degrees with the cube in it."""
+        yaw, the hand could turn 90 degrees with the cube in it. Fingers past
+        :attr:`CLOSED_GAP` but still closing count as grasping, not held: with them held,
+        resumed along the expert's own Stack episode the labels lifted 2 to 3 steps before
+        the fingers had settled on the cube."""
         self.reset(env)
         carrying = next((i for i, p in enumerate(self.phases) if p.holding), None)
         if carrying is None or carrying == 0:
@@ -163,7 +171,12 @@ class Expert:
         site, rot = env.eef_pose()
         distance = float(np.linalg.norm(_body(env, body) - site))
         gap = _finger_gap(env)
-        if self.EMPTY_GAP < gap < self.CLOSED_GAP and distance < self.DROP_DISTANCE:
+        if (self.EMPTY_GAP < gap < self.CLOSED_GAP and distance < self.DROP_DISTANCE
+                and env.finger_closing_speed() > self.CLOSING_SPEED):
+            grasp = self.phases[carrying - 1]
+            self.index = carrying - 1
+            self.phase_steps = max(0, grasp.steps - self.SETTLE_STEPS)
+        elif self.EMPTY_GAP < gap < self.CLOSED_GAP and distance < self.DROP_DISTANCE:
             held = next((i for i in range(carrying, len(self.phases))
                          if not self.phases[i].holding), len(self.phases))
             self.index = last_passing(range(carrying, held))

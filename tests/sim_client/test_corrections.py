@@ -181,13 +181,14 @@ def test_a_resumed_expert_goes_on_where_the_stack_expert_is():
         env.reset(1000)
         driver = Expert("stack", 1000)
         driver.reset(env)
-        seen = []
+        seen, closing = [], []
         while driver.phase != "done" and env.steps < 200:
             resumed = Expert("stack", 1000)
             resumed.resume(env)
             label = resumed.act(env)
             action = driver.act(env)
             seen.append((driver.phase, resumed.phase, label))
+            closing.append((resumed.phase, env.finger_closing_speed()))
             env.step(action)
         for phase in ("descend", "lift", "over", "lower"):
             at = [(r, a) for p, r, a in seen if p == phase]
@@ -197,6 +198,10 @@ def test_a_resumed_expert_goes_on_where_the_stack_expert_is():
             # there it goes over at once (the expert's own run went higher first).
             assert agree >= (0.6 if phase == "lift" else 0.8), (
                 phase, [r for r, _ in at if r != phase])
+        # Fingers still closing on the cube finish the grasp: none of those labels lifts.
+        speeds = [v for r, v in closing if r == "grasp"]
+        assert max(speeds) > Expert.CLOSING_SPEED
+        assert all(v <= Expert.CLOSING_SPEED for r, v in closing if r == "lift")
         held = [a for p, _, a in seen if p in ("lift", "over", "lower")]
         # Held, the hand stays closed and keeps its yaw (no 90-degree turn with the cube).
         assert all(a[6] > 0 for a in held)
