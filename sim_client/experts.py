@@ -364,7 +364,11 @@ def plan_stack(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase], floa
 def plan_pickplacecan(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase], float]:
     # A cylinder: any yaw grasps it, so the gripper keeps its own.
     phases, yaw = _pick(env, rng, "Can_main", None, grasp_dz=0.01)
-    rest_z = _body(env, "Can_main")[2]  # can centre when it stands on a bin floor
+    # The can's centre standing on a bin floor (where robosuite puts it at reset). Not
+    # the can's height now: resumed with the can in the hand, "lower" then aimed at
+    # where it was held, and the labels over the goal bin said rise and let go.
+    can = env.env.objects[env.env.object_id]
+    rest_z = float(env.env.bin2_pos[2] - can.bottom_offset[2])
     # robosuite's target is the middle of the can's compartment in the far bin, at the
     # edge of the Panda's reach (the arm tilts and crawls there); aim for the part of
     # the compartment nearest the robot, clear of the dividers.

@@ -210,6 +210,28 @@ def test_a_resumed_expert_goes_on_where_the_stack_expert_is():
         env.close()
 
 
+def test_a_resumed_expert_lowers_the_can_the_pickplacecan_expert_lowers():
+    env = make_env("pickplacecan", image_size=64, seed=0, render=False)
+    try:
+        env.reset(1000)
+        driver = Expert("pickplacecan", 1000)
+        driver.reset(env)
+        lowering = []
+        while driver.phase != "done" and env.steps < 300:
+            action = driver.act(env)
+            if driver.phase == "lower":
+                resumed = Expert("pickplacecan", 1000)
+                resumed.resume(env)
+                lowering.append((resumed.phase, resumed.act(env)[2]))
+            env.step(action)
+        assert len(lowering) > 5 and env.success()
+        assert np.mean([p == "lower" for p, _ in lowering]) >= 0.8, lowering
+        # Held over the goal bin, the label goes down to the bin floor, never up.
+        assert all(dz < 0 for p, dz in lowering if p == "lower"), lowering
+    finally:
+        env.close()
+
+
 def test_a_hand_closed_on_nothing_reaches_for_the_cube_again(envs):
     env, _ = envs
     env.reset(1000)
