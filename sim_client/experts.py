@@ -342,7 +342,11 @@ def plan_stack(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase], floa
         return float(np.linalg.norm((_body(e, "cubeA_main") - above(hover)(e))[:2]))
 
     def lifted(e: SimEnv) -> bool:  # high enough to carry the cube over the other one
-        return bool(_body(e, "cubeA_main")[2] >= above(hover)(e)[2] - 0.01)
+        # ... or near it, clear of its top: "over" centres it, where a plan from "lift"
+        # rose first (the hand 2-4 cm off the other cube, going down, was sent back up).
+        cube = _body(e, "cubeA_main")[2]
+        return bool(cube >= above(hover)(e)[2] - 0.01 or (
+            beside(e) < 0.04 and cube >= _body(e, "cubeB_main")[2] + stacked - 0.005))
 
     def over_it(e: SimEnv) -> bool:  # above the other cube (or on it, a little off), low
         # Within 2 cm across, the cube (2 cm half size) rests on the other (2.5 cm): lower
@@ -379,6 +383,7 @@ def plan_pickplacecan(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase
     # The bin walls top out 0.1 m above the bins; carry the can's bottom clear of them.
     carry_z = float(env.env.bin2_pos[2]) + 0.1 + rng.uniform(0.10, 0.15)
     drop = rng.uniform(0.02, 0.04)
+    near_goal = 0.035  # m across: over the goal, lower from here
 
     def over_goal(e: SimEnv) -> np.ndarray:
         return np.array([goal[0], goal[1], carry_z])
@@ -390,10 +395,13 @@ def plan_pickplacecan(env: SimEnv, rng: np.random.Generator) -> tuple[list[Phase
         return float(np.linalg.norm(_body(e, "Can_main")[:2] - goal[:2]))
 
     def lifted(e: SimEnv) -> bool:  # where "lift" ends (its tolerance) or near the goal
-        return bool(e.eef_pose()[0][2] >= carry_z - 0.03 or beside(e) < 0.03)
+        return bool(e.eef_pose()[0][2] >= carry_z - 0.03 or beside(e) < near_goal)
 
     def over_it(e: SimEnv) -> bool:  # where "carry" ends: above the goal, not above carry_z
-        return bool(beside(e) < 0.02 and _body(e, "Can_main")[2] < carry_z + 0.02)
+        # Within near_goal across, lower (the lower target centres it on the way): with
+        # 2 cm, a can 2-3 cm off its goal (each expert draws its own, +-1.5 cm) on the
+        # way down was labelled "carry", back up to carry_z, and the policy bounced.
+        return bool(beside(e) < near_goal and _body(e, "Can_main")[2] < carry_z + 0.02)
 
     phases += [
         Phase("lift", _FromHere(np.zeros(3), z=carry_z), CLOSED, tol=0.03, speed=0.8,
