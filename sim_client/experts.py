@@ -171,12 +171,11 @@ class Expert:
         site, rot = env.eef_pose()
         distance = float(np.linalg.norm(_body(env, body) - site))
         gap = _finger_gap(env)
-        if (self.EMPTY_GAP < gap < self.CLOSED_GAP and distance < self.DROP_DISTANCE
-                and env.finger_closing_speed() > self.CLOSING_SPEED):
-            grasp = self.phases[carrying - 1]
+        closed_on_it = self.EMPTY_GAP < gap < self.CLOSED_GAP and distance < self.DROP_DISTANCE
+        if closed_on_it and env.finger_closing_speed() > self.CLOSING_SPEED:
             self.index = carrying - 1
-            self.phase_steps = max(0, grasp.steps - self.SETTLE_STEPS)
-        elif self.EMPTY_GAP < gap < self.CLOSED_GAP and distance < self.DROP_DISTANCE:
+            self.phase_steps = max(0, self.phases[self.index].steps - self.SETTLE_STEPS)
+        elif closed_on_it:
             held = next((i for i in range(carrying, len(self.phases))
                          if not self.phases[i].holding), len(self.phases))
             self.index = last_passing(range(carrying, held))

@@ -173,23 +173,28 @@ def test_dagger_queue_labels_what_the_real_time_robot_sends(envs):
         render.close()
 
 
+def _expert_episode(env, task: str, seed: int, max_steps: int):
+    """The expert's own episode from ``seed``: its phase and action before each step."""
+    env.reset(seed)
+    driver = Expert(task, seed)
+    driver.reset(env)
+    while driver.phase != "done" and env.steps < max_steps:
+        action = driver.act(env)
+        yield driver.phase, action
+        env.step(action)
+
+
 def test_a_resumed_expert_goes_on_where_the_stack_expert_is():
     # The same seed plans the same hover heights and offsets: resumed at any step of the
     # expert's own episode, it should be in the phase the expert is in, and act alike.
     env = make_env("stack", image_size=64, seed=0, render=False)
     try:
-        env.reset(1000)
-        driver = Expert("stack", 1000)
-        driver.reset(env)
         seen, closing = [], []
-        while driver.phase != "done" and env.steps < 200:
+        for phase, _ in _expert_episode(env, "stack", 1000, 200):
             resumed = Expert("stack", 1000)
             resumed.resume(env)
-            label = resumed.act(env)
-            action = driver.act(env)
-            seen.append((driver.phase, resumed.phase, label))
+            seen.append((phase, resumed.phase, resumed.act(env)))
             closing.append((resumed.phase, env.finger_closing_speed()))
-            env.step(action)
         for phase in ("descend", "lift", "over", "lower"):
             at = [(r, a) for p, r, a in seen if p == phase]
             assert at, phase
@@ -213,20 +218,15 @@ def test_a_resumed_expert_goes_on_where_the_stack_expert_is():
 def test_a_resumed_expert_lowers_the_can_the_pickplacecan_expert_lowers():
     env = make_env("pickplacecan", image_size=64, seed=0, render=False)
     try:
-        env.reset(1000)
-        driver = Expert("pickplacecan", 1000)
-        driver.reset(env)
         lowering = []
-        while driver.phase != "done" and env.steps < 300:
-            action = driver.act(env)
-            if driver.phase == "lower":
+        for phase, _ in _expert_episode(env, "pickplacecan", 1000, 300):
+            if phase == "lower":
                 # Other seeds draw other goals (+-1.5 cm) and heights, as `sparc dagger`'s
                 # experts do: over the goal bin they lower all the same.
                 for seed in (1000, 1001, 1002, 1003):
                     resumed = Expert("pickplacecan", seed)
                     resumed.resume(env)
                     lowering.append((seed, resumed.phase, resumed.act(env)[2]))
-            env.step(action)
         assert len(lowering) > 20 and env.success()
         assert np.mean([p == "lower" for s, p, _ in lowering if s == 1000]) >= 0.8, lowering
         # Held over the goal bin, the label goes down to the bin floor, never up.
