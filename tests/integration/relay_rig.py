@@ -196,21 +196,36 @@ def summary(values: list[int]) -> dict[str, float]:
             "median": statistics.median(values) if values else 0}
 
 
-def truth(codec: str, edge_tap: Tap, image_of, state_of) -> dict[tuple[int, str], np.ndarray]:
+def truth(codec: str, edge_tap: Tap, image_of, state_of,
+          tap_may_miss: bool = False) -> dict[tuple[int, str], np.ndarray]:
     """(obs seq, camera) -> the image that frame must decode to.
 
     Learned codecs: the model's own reconstruction (``SPARC.reconstruct``) with the
     encoder's memory, replayed over the frames the edge sent; its coding-state
     checksum must be the one the edge put in each frame. Classical codecs: an
     independent decoder fed every frame the edge sent, in order.
+
+    A tap beside the edge sees every frame it sent, and a gap in a camera's stream
+    numbers is an error. A tap that reaches the edge through a router (``tap_may_miss``)
+    misses what the router was forwarding when it closed: after a gap the coding state
+    is unknown, and so is every frame up to the next refresh frame, left out here.
     """
     out = {}
     for cam in CAMERAS:
-        sent = edge_tap.frames[cam]
+        sent, last, lost = edge_tap.frames[cam], None, False
         if codec in ("sparc", "hyperprior"):
             enc = make_encoder(codec, camera=cam)  # for its model, memory and camera index
             model, memory, idx = enc.model, enc.memory, enc.camera
-            for f in sent:
+        else:
+            dec = make_decoder(codec)
+        for f in sent:
+            gap = last is not None and not f.refresh and f.seq != last + 1
+            last = f.seq
+            assert tap_may_miss or not gap, (cam, f.seq, "the tap missed a frame")
+            lost = (lost or gap) and not f.refresh
+            if lost:
+                continue
+            if codec in ("sparc", "hyperprior"):
                 if f.refresh:
                     memory.clear()
                 image, cs = model.reconstruct(image_of(cam, f.obs_seq), memory.tensor(),
@@ -218,9 +233,7 @@ def truth(codec: str, edge_tap: Tap, image_of, state_of) -> dict[tuple[int, str]
                 assert cs.checksum == f.state_checksum, (cam, f.obs_seq)
                 memory.push(cs.u)
                 out[(f.obs_seq, cam)] = image
-        else:
-            dec = make_decoder(codec)
-            for f in sent:
+            else:
                 out[(f.obs_seq, cam)] = dec.decode(f, state_of(f.obs_seq))
     return out
 

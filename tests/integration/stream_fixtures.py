@@ -8,6 +8,7 @@ so a restarted server needs no one to reconnect to it.
 
 from __future__ import annotations
 
+import statistics
 import threading
 import time
 from collections.abc import Callable
@@ -124,14 +125,19 @@ class Robot:
         self.actions: dict[int, wire.Actions] = {}
         self.dropped: dict[int, wire.ObsDropped] = {}  # the server's drop notices
         self.telemetry: dict[str, wire.Telemetry] = {}
+        self._published: dict[int, int] = {}  # seq -> time.monotonic_ns() at publish
+        self._latency_s: dict[int, float] = {}  # seq -> seconds from publish to its answer
         self._lock = threading.Lock()
         self._subs = [session.subscribe(zs, keys.actions(ROBOT), self._on_actions, self.metrics),
                       session.subscribe(zs, keys.telemetry(ROBOT), self._on_telemetry,
                                         self.metrics)]
 
     def _on_actions(self, msg, key) -> None:
+        now = time.monotonic_ns()
         with self._lock:
             (self.actions if isinstance(msg, wire.Actions) else self.dropped)[msg.obs_seq] = msg
+            if isinstance(msg, wire.Actions) and msg.obs_seq in self._published:
+                self._latency_s[msg.obs_seq] = (now - self._published[msg.obs_seq]) / 1e9
 
     def _on_telemetry(self, msg, key) -> None:
         with self._lock:
@@ -140,6 +146,8 @@ class Robot:
     def publish(self, seq: int, step: int | None = None) -> None:
         step = seq if step is None else step
         now = time.time_ns()
+        with self._lock:
+            self._published[seq] = time.monotonic_ns()
         for cam in CAMERAS:
             self._raw[cam].put(wire.RawFrame(robot=ROBOT, camera=cam, seq=seq, capture_ns=now,
                                              image=frame_of(cam, step)))
@@ -156,6 +164,13 @@ class Robot:
     def answered(self) -> dict[int, wire.Actions]:
         with self._lock:
             return dict(self.actions)
+
+    def median_latency_s(self) -> float:
+        """Median seconds from publishing an observation to its answer, over those answered."""
+        with self._lock:
+            values = list(self._latency_s.values())
+        assert values, "no observation was answered"
+        return statistics.median(values)
 
     def told_dropped(self) -> dict[int, wire.ObsDropped]:
         with self._lock:

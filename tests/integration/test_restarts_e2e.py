@@ -44,6 +44,7 @@ LOOP = 20  # the synthetic scene repeats its motion every LOOP steps
 BEFORE = 25  # observations streamed before the disruption (ends mid-LOOP: no scene cut)
 AFTER_S = 2.5  # seconds streamed after the disruption ended
 RECOVER_WITHIN = 30  # observations from the end of a disruption to the first answer again
+WARM_UP = 3  # observations a restarted daemon may give up on while it warms up
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -120,24 +121,33 @@ def disrupted(rs: RelayedStream, policy: RecordingPolicy, disrupt) -> dict:
     # given up by the server with a notice; none is lost without a word. A host that cannot
     # serve this 20 Hz stream gives up on some observations before the disruption too (40
     # to 58 % of them in the hyperprior rig on one 2-core host, every one with a notice), so
-    # the bar is the service before it: at most 10 points more given up after recovery.
+    # the bar is the service before it: at most 10 points more given up after recovery,
+    # and WARM_UP more: a new edge's first encodes run slower than its steady ones (7
+    # given up against 5 allowed once on a slow host, all in the first second).
     told = rs.robot.told_dropped()
     assert all(s in told for s in unanswered_after), (unanswered_after, figures)
-    allowed = max(1, int((len(seqs) - resumed) * (lost_before + 0.1)))
+    allowed = WARM_UP + int((len(seqs) - resumed) * (lost_before + 0.1))
     assert len(unanswered_after) <= allowed, (unanswered_after, figures)
     assert figures["recovery_obs"] <= RECOVER_WITHIN, figures
     return figures
 
 
-def check_decodes(rs: RelayedStream, policy: RecordingPolicy) -> None:
-    """Every image the policy got is the encoder's own reconstruction of that frame."""
-    expected = truth(rs.codec, rs.tap, image_of, state_at)
+def check_decodes(rs: RelayedStream, policy: RecordingPolicy, tap_may_miss=False) -> None:
+    """Every image the policy got is the encoder's own reconstruction of that frame; with
+    ``tap_may_miss`` (a tap behind a router), those the tap could not follow are left out,
+    and they are few."""
+    expected = truth(rs.codec, rs.tap, image_of, state_at, tap_may_miss)
     seen = policy.by_seq()
     assert seen
+    unknown = []
     for seq, observation in seen.items():
         np.testing.assert_array_equal(observation.state, state_at(seq))
         for cam in CAMERAS:
+            if (seq, cam) not in expected and tap_may_miss:
+                unknown.append((seq, cam))
+                continue
             assert np.array_equal(observation.images[cam], expected[(seq, cam)]), (seq, cam)
+    assert len(unknown) <= 0.1 * len(seen) * len(CAMERAS), (unknown, len(seen))
 
 
 @pytest.mark.parametrize("codec", ["hyperprior", "h264"])
@@ -264,4 +274,6 @@ def test_a_restarted_router_resumes_the_stream():
         edge = rs.robot.counters("edge")
     assert rs.rcs == [0, 0], rs.rcs
     assert edge.get("server_joined", 0) >= 2, edge  # the server's token came back with it
-    check_decodes(rs, policy)
+    # The robot's tap is a client of the router too: it misses what the router was
+    # forwarding as it closed, which the server may have got.
+    check_decodes(rs, policy, tap_may_miss=True)
