@@ -53,11 +53,11 @@ def test_a_stream_joined_midway_asks_for_a_refresh_and_resumes_at_it(rig_factory
     assert rig.answered() == []
     for c in CAMS:  # the edge serves the request
         encs[c].request_refresh()
-    for seq in (6, 7):
+    for seq in (6, 7):  # one at a time: two ready together, the older is superseded
         rig.obs(seq)
         for c in CAMS:
             rig.frame(c, encs[c].encode(image(seq)), seq)
-    assert wait_for(lambda: rig.answered() == [6, 7])
+        assert wait_for(lambda: rig.answered() == list(range(6, seq + 1)))  # noqa: B023
     assert rig.metrics.counter(f"resumed.{CAMS[0]}") == 1
     actions = rig.actions.all()[0]
     assert actions.actions.shape == (4, 7) and actions.server_id == "s1"
