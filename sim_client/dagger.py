@@ -61,6 +61,9 @@ class DaggerConfig:
     policy: str = field(default="", metadata={"help": "the policy that drives (default: "
                                                       "shipped); with --robot replay it must "
                                                       "condition on --delays"})
+    seeds: list[int] = field(default_factory=list, metadata={
+        "help": "these episode seeds instead of --episodes from --seed-base (e.g. those "
+                "whose objects start where the policy fails; keep clear of the eval seeds)"})
     out: str = field(default="data/dagger/{task}.hdf5", metadata={"help": "HDF5 file"})
     workers: int = field(default=2, metadata={"help": "episodes in parallel over N processes"})
 
@@ -69,6 +72,14 @@ class DaggerConfig:
             raise ConfigError("--episodes, --workers and --execute must be positive")
         if not self.delays or min(self.delays) < 0:
             raise ConfigError(f"--delays must be non-negative, got {self.delays}")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ConfigError(f"--seeds repeats a seed: {self.seeds}")
+
+    def schedule(self) -> list[tuple[int, int]]:
+        """(seed, delay) per rollout: --seeds, else --episodes seeds from --seed-base, the
+        delays in turn."""
+        seeds = self.seeds or [self.seed_base + i for i in range(self.episodes)]
+        return [(s, self.delays[i % len(self.delays)]) for i, s in enumerate(seeds)]
 
 
 @dataclass
@@ -199,21 +210,21 @@ def run(args: argparse.Namespace) -> int:
                           f"actions; --delays asks for {max(cfg.delays)}")
     path = pathlib.Path(cfg.out.format(task=cfg.task))
     path.parent.mkdir(parents=True, exist_ok=True)
-    seeds = [cfg.seed_base + i for i in range(cfg.episodes)]
+    schedule = cfg.schedule()
     with h5py.File(path, "a") as out:
         for key, value in {"policy": policy.weights_hash, "execute": cfg.execute,
                            "task": cfg.task, "robot": cfg.robot}.items():
             if key in out.attrs and out.attrs[key] != value:
                 raise ConfigError(f"{path} was made with {key}={out.attrs[key]}, not {value}")
             out.attrs[key] = value
-        todo = [s for s in seeds if f"rollout_{s}" not in out]
+        todo = [(s, d) for s, d in schedule if f"rollout_{s}" not in out]
         ctx = multiprocessing.get_context("spawn")  # torch and MuJoCo do not survive fork
         with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker,
                                  initargs=(policy_path,)) as pool:
-            futures = [pool.submit(_worker, cfg.task, s,
-                                   cfg.delays[(s - cfg.seed_base) % len(cfg.delays)],
-                                   cfg.execute, cfg.robot) for s in todo]
-            bar = tqdm(as_completed(futures), total=len(seeds), initial=len(seeds) - len(todo),
+            futures = [pool.submit(_worker, cfg.task, s, d, cfg.execute, cfg.robot)
+                       for s, d in todo]
+            bar = tqdm(as_completed(futures), total=len(schedule),
+                       initial=len(schedule) - len(todo),
                        desc=f"dagger {cfg.task}", unit="ep", file=sys.stderr)
             for fut in bar:
                 write(out, fut.result(), cfg.task, TASKS[cfg.task].instruction)

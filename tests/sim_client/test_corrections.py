@@ -246,3 +246,15 @@ def test_a_hand_closed_on_nothing_reaches_for_the_cube_again(envs):
     resumed = Expert("lift", 1000)
     resumed.resume(env)
     assert resumed.phase in ("rise", "approach") and resumed.act(env)[6] < 0
+
+
+def test_dagger_schedule_takes_chosen_seeds_and_cycles_the_delays():
+    from sim_client.dagger import DaggerConfig
+
+    assert DaggerConfig(episodes=3, seed_base=5000, delays=[2, 6]).schedule() == [
+        (5000, 2), (5001, 6), (5002, 2)]
+    # --seeds replaces the run of seeds; the delays go by position, not by seed - base
+    assert DaggerConfig(seeds=[9013, 9002, 9040], delays=[2, 6]).schedule() == [
+        (9013, 2), (9002, 6), (9040, 2)]
+    with pytest.raises(ConfigError, match="repeats"):
+        DaggerConfig(seeds=[9013, 9013]).validate()
