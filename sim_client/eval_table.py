@@ -12,7 +12,8 @@ actions (`sparc eval --reanchor`; reports without the key predate it), and
 ``slowed xS`` when each chunk ran S times slower (`sparc eval --slowdown`), ``queued, N
 in flight`` for the real-time robot's queue on a step clock (`sparc eval --queue`; ``looks
 before gripping`` with `--look-before-grip`), ``on C
-frames`` when every frame went through codec C (`sparc eval --codec`), ``N flow steps``
+frames`` when every frame went through codec C (`sparc eval --codec`; its options and
+weights hash where the report has them), ``N flow steps``
 where the report records the policy's Euler steps (`sparc eval --flow-steps`). Every
 figure comes from the reports; the table says which file.
 """
@@ -32,7 +33,7 @@ def method(report: dict) -> str:
         if report.get("look_before_grip"):
             suffix += ", looks before gripping"
     if report.get("codec"):  # frames through a codec, not raw
-        suffix += f" on {report['codec']['name']} frames"
+        suffix += f" on {codec_label(report['codec'])} frames"
     if report.get("flow_steps"):  # reports from before `--flow-steps` do not say
         suffix += f", {report['flow_steps']} flow steps"
     if not report.get("delay"):
@@ -42,6 +43,16 @@ def method(report: dict) -> str:
     else:
         base = "trained" if report.get("committed_passed") else "naive"
     return (f"{base} re-anchored" if report.get("reanchor") else base) + suffix
+
+
+def codec_label(codec: dict) -> str:
+    """``sparc (d4cba038)``, ``h264 crf=46``: the codec, its options but a zoo name, and the
+    weights its streams loaded where the report records them (a zoo name can move)."""
+    options = " ".join(f"{k}={v}" for k, v in (codec.get("options") or {}).items()
+                       if k != "weights")
+    weights = codec.get("weights_hash", "")
+    return " ".join(p for p in (codec["name"], options, f"({weights[:8]})" if weights else "")
+                    if p)
 
 
 def column(report: dict) -> tuple[int, str, str, int]:

@@ -96,6 +96,13 @@ class CodecStreams:
         self.name, self.options = name, options
         self.reset_counters()
 
+    def identity(self) -> dict[str, Any]:
+        """What the report records of the codec: name, options and, for a learned one, the
+        model and weights its streams loaded (a zoo name may later point at others)."""
+        first = next(iter(self.encoders.values()))
+        return {"name": self.name, "options": self.options, "model": first.model_id,
+                "weights_hash": first.weights_hash}
+
     def reset_counters(self) -> None:
         """Start counting anew (per task): per frame, all cameras, the bpp of y + z alone
         (the paper's figure, as `sparc demo` reports it) and the whole payload's bytes."""
@@ -551,7 +558,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "policy": str(args.policy), "model_id": policy.model_id,
         "weights_hash": policy.weights_hash,
-        "codec": {"name": args.codec, "options": options} if args.codec else None,
+        "codec": streams.identity() if streams is not None else None,
         "seed": args.seed, "episodes_per_task": args.episodes, "execute": args.execute,
         "image_size": policy.image_size, "lockstep": args.delay == 0, "delay": args.delay,
         "committed_passed": args.pass_committed, "max_delay": getattr(policy, "max_delay", 0),

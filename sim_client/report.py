@@ -500,8 +500,8 @@ class Report:
             sources.append(self.load(rel))
         head = ["file", "task", "mode", "control Hz", "aggregation", "extra ms", "committed",
                 "in flight", "re-anchored", "looks", "guidance", "policy", "flow steps",
-                "codec model", "success", "Wilson 95 %", "mean bpp", "end-to-end p50 ms",
-                "answer delay p50 steps", "sim speed", "stalls"]
+                "codec model", "codec weights", "success", "Wilson 95 %", "mean bpp",
+                "end-to-end p50 ms", "answer delay p50 steps", "sim speed", "stalls"]
         if not rows:
             return notes
         return [Table(head, rows), *notes, self.commands(sources)]
@@ -531,6 +531,8 @@ class Report:
                 (src.opt("sim", "max_in_flight"),), (src.opt("sim", "reanchor"),),
                 (src.opt("sim", "look_before_grip"),), (src.opt("guidance"),),
                 (src.opt("policy"),), (src.opt("flow_steps"),), (src.opt("codec", "model"),),
+                # one model id can ship with other weights (a retrain): the hash tells them apart
+                (src.opt("codec", "weights_hash"),),
                 (src.fig("summary", "successes"), "/", src.fig("summary", "episodes")),
                 (lo, "–", hi), (src.opt("summary", "bpp", "mean", fmt=".4f"),),
                 (src.opt("summary", "latency_ms", "end-to-end", "p50", fmt=".0f"),),

@@ -164,6 +164,11 @@ def test_codec_streams_open_the_weights_they_are_given():
 
     streams = CodecStreams("hyperprior", {"weights": "hyperprior"}, ("agentview",))
     assert streams.encoders["agentview"].model_id == load("hyperprior").model_id
+    # The report names the weights, not only the zoo name, which may later point elsewhere.
+    assert streams.identity() == {"name": "hyperprior", "options": {"weights": "hyperprior"},
+                                  "model": load("hyperprior").model_id,
+                                  "weights_hash": load("hyperprior").weights_hash}
+    assert CodecStreams("jpeg", {"quality": 50}, ("agentview",)).identity()["weights_hash"] == ""
     with pytest.raises(EvalError, match="no-such-model"):
         CodecStreams("hyperprior", {"weights": "no-such-model"}, ("agentview",))
 

@@ -55,6 +55,21 @@ def test_queued_replays_say_how_many_were_in_flight(tmp_path):
     assert method({**queued, "look_before_grip": False}) == method(queued)
 
 
+def test_frames_of_two_codec_weights_or_settings_get_their_own_columns(tmp_path):
+    plain = json.loads(_report(tmp_path / "a.json", 0, False, "none", 3).read_text())
+    old = {**plain, "codec": {"name": "sparc", "options": {}, "weights_hash": "d2c76d2c7fd0"}}
+    new = {**plain, "codec": {"name": "sparc", "options": {"weights": "sparc"},
+                              "weights_hash": "d4cba0388aef"}}
+    assert method(old) == "lockstep on sparc (d2c76d2c) frames"
+    assert method(new) == "lockstep on sparc (d4cba038) frames"
+    h264 = {**plain, "codec": {"name": "h264", "options": {"crf": 46}, "weights_hash": ""}}
+    assert method(h264) == "lockstep on h264 crf=46 frames"
+    for name, report in {"old": old, "new": new}.items():
+        (tmp_path / f"{name}.json").write_text(json.dumps(report))
+    md = table([tmp_path / "old.json", tmp_path / "new.json"])
+    assert "old.json" in md and "new.json" in md  # two columns, neither hides the other
+
+
 def test_reports_with_other_flow_steps_get_their_own_column(tmp_path):
     plain = json.loads(_report(tmp_path / "a.json", 0, False, "none", 9).read_text())
     assert method({**plain, "flow_steps": 5}) == "lockstep, 5 flow steps"
