@@ -23,13 +23,17 @@ def frame() -> np.ndarray:
 
 
 # Each SPARC point against the backbone it was trained on; the shares are what its
-# selector keeps of this frame with room (sparc-pq1-q1, lambda 0.03, masks about 19 %).
+# selector keeps of this frame with room, of the latent symbols and of the bytes
+# (sparc-pq1-q1, lambda 0.03, masks about 19 % of the symbols; retrained against the
+# default policy d2c99be1 it drops entries that cost little, 44 bytes against its
+# backbone's 48 here, where its weights trained against 13a42e12 wrote under 0.9 of them).
 # sparc-pq1-q2 (lambda 0.01) is left out: it masks under 1 % and writes this frame in
 # its backbone's byte count.
-@pytest.mark.parametrize("name, base, share", [("sparc-pq1-q1", "perceptual-q1", 0.9),
-                                               ("sparc-pq2-q1", "perceptual-q2", 0.5),
-                                               ("sparc-pq2-q2", "perceptual-q2", 0.6)])
-def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame, name, base, share):
+@pytest.mark.parametrize("name, base, symbols, size", [("sparc-pq1-q1", "perceptual-q1", 0.9, 0.95),
+                                                       ("sparc-pq2-q1", "perceptual-q2", 0.5, 0.5),
+                                                       ("sparc-pq2-q2", "perceptual-q2", 0.6, 0.6)])
+def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame, name, base, symbols,
+                                                               size):
     sparc, backbone = load(name), load(base)
     assert sparc.manifest["backbone"]["weights_hash"] == backbone.weights_hash
     assert sparc.manifest["selector_trained"] is True
@@ -37,9 +41,9 @@ def test_sparc_and_its_backbone_no_longer_write_the_same_bytes(frame, name, base
     masked = SparcEncoder(sparc, camera="agentview").encode(frame, state)
     plain = HyperpriorEncoder(backbone, camera="agentview").encode(frame)
     assert masked.payload != plain.payload
-    assert masked.latent_bytes < share * plain.latent_bytes, (masked.latent_bytes,
-                                                               plain.latent_bytes)
-    assert masked.timings["coded_symbols"] < share * masked.timings["total_symbols"]
+    assert masked.latent_bytes < size * plain.latent_bytes, (masked.latent_bytes,
+                                                             plain.latent_bytes)
+    assert masked.timings["coded_symbols"] < symbols * masked.timings["total_symbols"]
     decoded = SparcDecoder(sparc, camera="agentview").decode(masked, state)
     own, _ = sparc.model.reconstruct(frame, None, state, 0)
     np.testing.assert_array_equal(decoded, own)
@@ -93,3 +97,16 @@ def test_the_perceptual_ladder_is_ordered_by_rate(frame):
     sizes = [HyperpriorEncoder(load(n), camera="agentview").encode(frame).latent_bytes
              for n in ("perceptual-q1", "perceptual-q2")]
     assert sizes[0] < sizes[1], sizes
+
+
+def test_the_default_sparc_point_was_trained_against_the_default_policy():
+    """SPARC's decoder and selector learn what one policy needs (its action loss): the
+    `sparc` the demo streams must have learned it from the policy the server runs. Trained
+    against the policy shipped before, it kept PickPlaceCan 25/30 with answers 11 steps
+    late where its retrain against the default keeps 28/30 (results/queue)."""
+    import json
+
+    from server import DEFAULT_POLICY
+
+    shipped = json.loads(DEFAULT_POLICY.with_suffix(".json").read_text())["weights_hash"]
+    assert load("sparc").manifest["policy"]["weights_hash"] == shipped
