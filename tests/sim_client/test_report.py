@@ -105,6 +105,8 @@ def test_every_number_of_the_committed_report_comes_from_a_json_file(tmp_path):
         assert f"## {title}" in text
     assert "not measured" not in text
     assert "results/sweep_shipped/sweep.json" in text
+    # demo cells of one codec model with two weights (before and after a retrain) say which
+    assert "| d4cba0388aefb167 |" in text and "| d2c76d2c7fd0a2df |" in text
     # bench_codec.json carries no argv: its command comes from results/README.md's table
     assert "sparc bench codec --frames data/demos_lift.hdf5" in text
     plots = sorted(p.name for p in (tmp_path / "results").iterdir())
