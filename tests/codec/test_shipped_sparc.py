@@ -3,6 +3,7 @@ entries, so it writes other (fewer) bytes than its backbone, and decodes them ex
 
 from __future__ import annotations
 
+import json
 import pathlib
 
 import cv2
@@ -11,6 +12,7 @@ import pytest
 
 from codec.learned import HyperpriorDecoder, HyperpriorEncoder, SparcDecoder, SparcEncoder
 from codec.zoo import load
+from server import DEFAULT_POLICY
 
 FRAME = pathlib.Path(__file__).parent.parent / "data" / "pickplacecan_agentview.png"
 
@@ -104,9 +106,5 @@ def test_the_default_sparc_point_was_trained_against_the_default_policy():
     `sparc` the demo streams must have learned it from the policy the server runs. Trained
     against the policy shipped before, it kept PickPlaceCan 25/30 with answers 11 steps
     late where its retrain against the default keeps 28/30 (results/queue)."""
-    import json
-
-    from server import DEFAULT_POLICY
-
     shipped = json.loads(DEFAULT_POLICY.with_suffix(".json").read_text())["weights_hash"]
     assert load("sparc").manifest["policy"]["weights_hash"] == shipped
