@@ -257,6 +257,7 @@ class Report:
         self.raws: dict[str, dict[str, Raw]] = {}  # sweep -> task -> its raw-image row
         self.plots: dict[str, pathlib.Path] = {}  # task -> png, once written
         self.curves: list[Source] = []  # backbone manifests with a held-out curve
+        self.realtime_runs: list[Source] = []  # `sparc demo` runs the real-time plot draws
 
     @property
     def tables(self) -> list[Table]:
@@ -498,13 +499,60 @@ class Report:
                 notes.append(self.not_measured(e))
                 continue
             sources.append(self.load(rel))
+        self.realtime_runs = [s for s in sources if _plotted_realtime(s)]
         head = ["file", "task", "mode", "control Hz", "aggregation", "extra ms", "committed",
-                "in flight", "re-anchored", "looks", "guidance", "policy", "flow steps",
+                "in flight", "re-anchored", "looks", "guidance", "policy", "policy weights",
+                "flow steps",
                 "codec model", "codec weights", "success", "Wilson 95 %", "mean bpp",
                 "end-to-end p50 ms", "answer delay p50 steps", "sim speed", "stalls"]
         if not rows:
             return notes
-        return [Table(head, rows), *notes, self.commands(sources)]
+        plot = (["![real time: success against the extra latency, per robot method]"
+                 "({plot:realtime_methods})"] if self.realtime_runs else [])
+        return [Table(head, rows), *notes, *plot, self.commands(sources)]
+
+    def realtime_cells(self) -> dict[tuple[str, str], dict[float, list[int]]]:
+        """(task, line label) -> extra latency ms -> [successes, episodes]: a line for each
+        policy, codec and robot method of the runs that record the served policy's
+        weights, repeats of a cell pooled."""
+        cells: dict[tuple[str, str], dict[float, list[int]]] = {}
+        for src in self.realtime_runs:
+            sim = src.data["sim"]
+            label = (f"{_robot_method(src)} (policy {src.data['policy_weights'][:8]}, codec "
+                     f"{str(src.data.get('codec', {}).get('weights_hash') or '-')[:8]})")
+            kn = cells.setdefault((sim["task"], label), {}).setdefault(
+                float(sim["extra_latency_ms"]), [0, 0])
+            kn[0] += int(src.data["summary"]["successes"])
+            kn[1] += int(src.data["summary"]["episodes"])
+        return cells
+
+    def write_realtime_plot(self, directory: pathlib.Path, plt) -> None:
+        """Success against ``--extra-latency-ms`` (`realtime_cells`), one panel a task."""
+        cells = self.realtime_cells()
+        tasks = list(dict.fromkeys(task for task, _ in cells))
+        fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4.5), squeeze=False)
+        colours: dict[str, Any] = {}
+        for ax, task in zip(axes[0], tasks, strict=True):
+            for (t, label), points in cells.items():
+                if t != task:
+                    continue
+                xs = sorted(points)
+                rates = [points[x][0] / points[x][1] for x in xs]
+                lows, highs = zip(*(wilson_interval(*points[x]) for x in xs), strict=True)
+                colour = colours.setdefault(label, plt.get_cmap("tab10")(len(colours) % 10))
+                ax.errorbar(xs, rates, fmt="o-", color=colour, capsize=3, label=label,
+                            yerr=[[max(0.0, r - lo) for r, lo in zip(rates, lows, strict=True)],
+                                  [max(0.0, hi - r) for r, hi in zip(rates, highs, strict=True)]])
+            ax.set(xlabel="extra latency on the action path, ms (--extra-latency-ms)",
+                   ylabel="success rate (Wilson 95 %)", ylim=(-0.03, 1.03),
+                   title=f"{task}: `sparc demo` in real time")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=6, loc="lower left")
+        fig.tight_layout()
+        path = directory / "realtime_methods.png"
+        fig.savefig(path, dpi=110, metadata={"Software": None})
+        plt.close(fig)
+        self.plots["realtime_methods"] = path
 
     def stage_table(self) -> list[str | Table]:
         """The demo's stage table (p50 per observation, all cameras) of the runs in
@@ -530,7 +578,9 @@ class Report:
                 (src.opt("sim", "extra_latency_ms", fmt="g"),), (src.opt("sim", "committed"),),
                 (src.opt("sim", "max_in_flight"),), (src.opt("sim", "reanchor"),),
                 (src.opt("sim", "look_before_grip"),), (src.opt("guidance"),),
-                (src.opt("policy"),), (src.opt("flow_steps"),), (src.opt("codec", "model"),),
+                # – in files from before the demo recorded the served policy's hash
+                (src.opt("policy"),), (src.opt("policy_weights"),),
+                (src.opt("flow_steps"),), (src.opt("codec", "model"),),
                 # one model id can ship with other weights (a retrain): the hash tells them apart
                 (src.opt("codec", "weights_hash"),),
                 (src.fig("summary", "successes"), "/", src.fig("summary", "episodes")),
@@ -921,6 +971,8 @@ class Report:
         directory.mkdir(parents=True, exist_ok=True)
         if self.curves:
             self.write_backbone_plot(directory, plt)
+        if self.realtime_runs:
+            self.write_realtime_plot(directory, plt)
         sweeps = list(dict.fromkeys(p.sweep for p in self.points))
         styles = ["o-", "s--", "^:", "D-."]
         for task in dict.fromkeys(p.task for p in self.points):
@@ -965,6 +1017,27 @@ class Report:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text)
         return text
+
+
+def _plotted_realtime(src: Source) -> bool:
+    """A real-time `sparc demo` run that names the policy it served (the plot groups by it)."""
+    return (src.has("policy_weights") and src.opt("sim", "run_mode") is not None
+            and src.get("sim", "run_mode") == "realtime" and src.has("sim", "extra_latency_ms"))
+
+
+def _robot_method(src: Source) -> str:
+    """The robot's handling of late chunks, in words, from the run's settings."""
+    sim = src.data["sim"]
+    parts = ["re-anchored" if sim.get("reanchor") else "chunks as they come"]
+    if sim.get("look_before_grip"):
+        parts.append("looks before gripping")
+    if sim.get("hold_for_answer"):
+        parts.append("holds for the answer")
+    if src.data.get("guidance") not in (None, "none"):
+        parts.append(f"{src.data['guidance'].upper()} guidance")
+    n = sim.get("max_in_flight")
+    parts.append("in flight as needed" if n == 0 else f"{n} in flight")
+    return ", ".join(parts)
 
 
 def _bpp_key(p: Point) -> tuple[bool, float]:

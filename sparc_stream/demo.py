@@ -183,20 +183,32 @@ def _batch(args) -> list[str]:
     return ["--batch-cameras"] if args.batch_cameras else []
 
 
-def served_flow_steps(args) -> int | None:
-    """The Euler steps the server's flow policy samples with: ``--flow-steps``, else its
-    manifest's (None for a policy without one)."""
-    if args.flow_steps is not None:
-        return args.flow_steps
+def _served_record(args) -> dict[str, Any]:
+    """The sidecar of the policy the server loads ({} for one without a readable sidecar)."""
     from server import DEFAULT_POLICY
     from server.policy.base import CheckpointError
     from server.policy.checkpoint import read_sidecar, resolve
 
     try:
-        record = read_sidecar(resolve(pathlib.Path(args.policy_path or DEFAULT_POLICY)))
-    except CheckpointError:
-        return None
-    return record.get("config", {}).get("flow_steps")
+        return read_sidecar(resolve(pathlib.Path(args.policy_path or DEFAULT_POLICY)))
+    except CheckpointError as e:
+        log.warning("demo: the served policy's sidecar: %s", e)
+        return {}
+
+
+def served_flow_steps(args) -> int | None:
+    """The Euler steps the server's flow policy samples with: ``--flow-steps``, else its
+    manifest's (None for a policy without one)."""
+    if args.flow_steps is not None:
+        return args.flow_steps
+    return _served_record(args).get("config", {}).get("flow_steps")
+
+
+def served_policy_weights(args) -> str | None:
+    """The weights hash of the policy the server serves: its sidecar's, which the server
+    checks the weights against when it loads them. One path (the zoo's) holds another
+    policy after a retrain; the hash tells them apart."""
+    return _served_record(args).get("weights_hash")
 
 
 def _policy_options(args) -> list[str]:
@@ -402,6 +414,7 @@ def _report(args, workdir: pathlib.Path, observer, wall: float) -> dict[str, Any
     return {"title": title, "summary": summary, "codec": {**info, "name": args.codec,
             "options": args.codec_option}, "wall_s": round(wall, 1), "workdir": str(workdir),
             "policy": args.policy_path or "server/zoo/default_policy.safetensors",
+            "policy_weights": served_policy_weights(args),
             "guidance": args.guidance, "flow_steps": served_flow_steps(args),
             "telemetry": observer.telemetry(), "argv": sys.argv,
             "sim": {k: v for k, v in sim.items() if k != "observations"}}

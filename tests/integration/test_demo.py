@@ -247,3 +247,24 @@ def test_real_time_options_reach_the_daemon_that_acts_on_them(tmp_path):
     assert demo.served_flow_steps(args) == 5
     assert demo.served_flow_steps(parser.parse_args([])) == shipped["config"]["flow_steps"]
     assert "--batch-cameras" not in plain["server"] + plain["edge"]
+
+
+@pytest.mark.skipif(not SHIPPED_POLICY.exists(), reason="no shipped policy in server/zoo")
+def test_the_report_records_the_weights_of_the_policy_served(tmp_path):
+    """The zoo's path holds another policy after a retrain: the demo's JSON names the
+    weights by the hash the server checks them against, and says None (with a warning)
+    for a path without a readable sidecar rather than guessing."""
+    import argparse
+    import shutil
+
+    parser = argparse.ArgumentParser()
+    demo.add_arguments(parser)
+    shipped = json.loads(SHIPPED_POLICY.with_suffix(".json").read_text())
+    assert demo.served_policy_weights(parser.parse_args([])) == shipped["weights_hash"]
+    other = tmp_path / "other.safetensors"
+    shutil.copy(SHIPPED_POLICY, other)
+    side = dict(shipped, weights_hash="0" * 64)
+    other.with_suffix(".json").write_text(json.dumps(side))
+    assert demo.served_policy_weights(parser.parse_args(["--policy-path", str(other)])) == "0" * 64
+    other.with_suffix(".json").unlink()
+    assert demo.served_policy_weights(parser.parse_args(["--policy-path", str(other)])) is None

@@ -110,8 +110,9 @@ def test_every_number_of_the_committed_report_comes_from_a_json_file(tmp_path):
     # bench_codec.json carries no argv: its command comes from results/README.md's table
     assert "sparc bench codec --frames data/demos_lift.hdf5" in text
     plots = sorted(p.name for p in (tmp_path / "results").iterdir())
-    assert plots == ["backbone_curve.png", "success_vs_bpp_lift.png",
+    assert plots == ["backbone_curve.png", "realtime_methods.png", "success_vs_bpp_lift.png",
                      "success_vs_bpp_pickplacecan.png", "success_vs_bpp_stack.png"]
+    assert "](results/realtime_methods.png)" in text
     assert "](results/success_vs_bpp_lift.png)" in text
     assert "](results/backbone_curve.png)" in text
 
@@ -127,6 +128,39 @@ def test_the_check_fails_on_a_typed_or_a_misread_figure():
     assert traced(RESULTS, wrongly_shown) == 0.94  # 0.9 shown: right at one decimal
     assert traced(RESULTS, Figure(47, source="eval_raw.json",
                                   path=("tasks", "pickplacecan", "successes"))) == 47
+
+
+def _demo_run(task, extra_ms, k, reanchor=True, guidance="none", policy="p" * 64):
+    run = {"summary": {"successes": k, "episodes": 30}, "guidance": guidance,
+           "codec": {"weights_hash": "c" * 64},
+           "sim": {"task": task, "run_mode": "realtime", "extra_latency_ms": extra_ms,
+                   "reanchor": reanchor, "look_before_grip": reanchor, "max_in_flight": 1}}
+    return run if policy is None else {**run, "policy_weights": policy}
+
+
+def test_the_real_time_plot_draws_one_line_per_policy_codec_and_robot_method(tmp_path):
+    root = tmp_path / "results"
+    _write(root / "realtime" / "a0.json", _demo_run("stack", 0.0, 29))
+    _write(root / "realtime" / "a400.json", _demo_run("stack", 400.0, 25))
+    _write(root / "realtime" / "a400_repeat.json", _demo_run("stack", 400.0, 27))
+    _write(root / "realtime" / "n0.json", _demo_run("stack", 0.0, 4, reanchor=False))
+    _write(root / "realtime" / "r0.json", _demo_run("stack", 0.0, 8, False, "rtc"))
+    _write(root / "realtime" / "old.json", _demo_run("stack", 0.0, 3, policy=None))
+    _write(root / "demo_lockstep.json", {**_demo_run("lift", 0.0, 30),
+                                         "sim": {"task": "lift", "run_mode": "lockstep"}})
+    report = Report(root).build()
+    cells = report.realtime_cells()
+    tail = " (policy pppppppp, codec cccccccc)"
+    assert cells == {
+        ("stack", "re-anchored, looks before gripping, 1 in flight" + tail):
+            {0.0: [29, 30], 400.0: [52, 60]},  # a repeat pools with its cell
+        ("stack", "chunks as they come, 1 in flight" + tail): {0.0: [4, 30]},
+        ("stack", "chunks as they come, RTC guidance, 1 in flight" + tail): {0.0: [8, 30]}}
+    text = report.write(tmp_path / "RESULTS.md", tmp_path / "plots")
+    assert (tmp_path / "plots" / "realtime_methods.png").stat().st_size > 0
+    assert "](plots/realtime_methods.png)" in text
+    # a run without the served policy's hash is a table row, not a line of the plot
+    assert "| old.json |" in text and "| demo_lockstep.json |" in text
 
 
 def _write(path: pathlib.Path, data) -> None:
