@@ -547,7 +547,7 @@ class Report:
                    ylabel="success rate (Wilson 95 %)", ylim=(-0.03, 1.03),
                    title=f"{task}: `sparc demo` in real time")
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=6, loc="lower left")
+            ax.legend(fontsize=6, loc="best")
         fig.tight_layout()
         path = directory / "realtime_methods.png"
         fig.savefig(path, dpi=110, metadata={"Software": None})
