@@ -518,8 +518,9 @@ class Report:
         cells: dict[tuple[str, str], dict[float, list[int]]] = {}
         for src in self.realtime_runs:
             sim = src.data["sim"]
+            codec = (src.data.get("codec") or {}).get("weights_hash") or "-"
             label = (f"{_robot_method(src)} (policy {src.data['policy_weights'][:8]}, codec "
-                     f"{str(src.data.get('codec', {}).get('weights_hash') or '-')[:8]})")
+                     f"{codec[:8]})")
             kn = cells.setdefault((sim["task"], label), {}).setdefault(
                 float(sim["extra_latency_ms"]), [0, 0])
             kn[0] += int(src.data["summary"]["successes"])
@@ -1021,7 +1022,7 @@ class Report:
 
 def _plotted_realtime(src: Source) -> bool:
     """A real-time `sparc demo` run that names the policy it served (the plot groups by it)."""
-    return (src.has("policy_weights") and src.opt("sim", "run_mode") is not None
+    return (src.has("policy_weights") and src.has("sim", "run_mode")
             and src.get("sim", "run_mode") == "realtime" and src.has("sim", "extra_latency_ms"))
 
 

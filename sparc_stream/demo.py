@@ -196,19 +196,20 @@ def _served_record(args) -> dict[str, Any]:
         return {}
 
 
-def served_flow_steps(args) -> int | None:
+def served_flow_steps(args, record: dict[str, Any] | None = None) -> int | None:
     """The Euler steps the server's flow policy samples with: ``--flow-steps``, else its
-    manifest's (None for a policy without one)."""
+    manifest's (None for a policy without one). ``record``: its sidecar, if already read."""
     if args.flow_steps is not None:
         return args.flow_steps
-    return _served_record(args).get("config", {}).get("flow_steps")
+    return (_served_record(args) if record is None else record).get("config", {}).get(
+        "flow_steps")
 
 
-def served_policy_weights(args) -> str | None:
+def served_policy_weights(args, record: dict[str, Any] | None = None) -> str | None:
     """The weights hash of the policy the server serves: its sidecar's, which the server
     checks the weights against when it loads them. One path (the zoo's) holds another
-    policy after a retrain; the hash tells them apart."""
-    return _served_record(args).get("weights_hash")
+    policy after a retrain; the hash tells them apart. ``record``: the sidecar, if read."""
+    return (_served_record(args) if record is None else record).get("weights_hash")
 
 
 def _policy_options(args) -> list[str]:
@@ -404,6 +405,7 @@ def _report(args, workdir: pathlib.Path, observer, wall: float) -> dict[str, Any
     cameras = tuple(observer.cameras or sim.get("cameras", ()))
     summary = demo_report.summarize(sim, cameras, args.image_size, args.image_size)
     info = observer.codec_info()
+    served = _served_record(args)  # read once: the policy's hash and its flow steps
     seeds = summary["seeds"]
     mode = (f"realtime {args.control_freq:g} Hz" if args.run_mode == "realtime"
             else args.run_mode)
@@ -414,8 +416,8 @@ def _report(args, workdir: pathlib.Path, observer, wall: float) -> dict[str, Any
     return {"title": title, "summary": summary, "codec": {**info, "name": args.codec,
             "options": args.codec_option}, "wall_s": round(wall, 1), "workdir": str(workdir),
             "policy": args.policy_path or "server/zoo/default_policy.safetensors",
-            "policy_weights": served_policy_weights(args),
-            "guidance": args.guidance, "flow_steps": served_flow_steps(args),
+            "policy_weights": served_policy_weights(args, served),
+            "guidance": args.guidance, "flow_steps": served_flow_steps(args, served),
             "telemetry": observer.telemetry(), "argv": sys.argv,
             "sim": {k: v for k, v in sim.items() if k != "observations"}}
 
